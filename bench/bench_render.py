@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 from surgipose.render.fit import get_primitives, random_views
+from surgipose.render.base import RenderSettings
 from surgipose.render.primitives import PrimitiveRenderer
 from surgipose.tool import load_tool
 
@@ -52,19 +53,25 @@ def main():
                     r.render(Tp, qq, K, (S, S))
 
             print(f"{backend:<8} {S:>4}² {timeit(fb, a.reps):>11.2f} {timeit(fo, a.reps):>8.2f}")
+    v = random_views(model, 324, 64, seed=1)
+    T = torch.tensor(np.stack([x[0] for x in v]), dtype=torch.float32)
+    q = torch.tensor(np.stack([x[1] for x in v]), dtype=torch.float32)
+    K = torch.tensor(np.stack([x[2] for x in v]), dtype=torch.float32)
+    modes = {"silhouette only": RenderSettings(want_rgb=False, want_parts=False, want_depth=False),
+             "silhouette+rgb (coarse scoring)": RenderSettings(want_parts=False, want_depth=False),
+             "all outputs": RenderSettings()}
     for backend in ["numba", "torch"]:
         r = PrimitiveRenderer(model, prims, backend)
-        v = random_views(model, 324, 64, seed=1)
-        T = torch.tensor(np.stack([x[0] for x in v]), dtype=torch.float32)
-        q = torch.tensor(np.stack([x[1] for x in v]), dtype=torch.float32)
-        K = torch.tensor(np.stack([x[2] for x in v]), dtype=torch.float32)
+        for name, st in modes.items():
+            if backend == "torch" and name != "all outputs":
+                continue            # the torch backend computes every output anyway
 
-        def batch():
-            with torch.no_grad():
-                r.render(T, q, K, (64, 64))
+            def batch():
+                with torch.no_grad():
+                    r.render(T, q, K, (64, 64), st)
 
-        print(f"{backend:<8} 324 hypotheses at 64², forward only: {timeit(batch, max(3, a.reps // 5)):.1f} ms")
-
+            print(f"{backend:<8} 324 hypotheses at 64², forward only, {name}: "
+                  f"{timeit(batch, max(3, a.reps // 5)):.1f} ms")
 
 if __name__ == "__main__":
     main()

@@ -90,6 +90,54 @@ def test_pose_and_joint_gradients_match_finite_differences(tool, backend):
         np.testing.assert_allclose(ga[grp], fd[grp], atol=0.05 * scale)
 
 
+def test_fused_numba_path_matches_torch_with_signed_joint_map():
+    """The numba path (numpy FK + hand-written chain rule through the joint screws) against torch
+    autograd, for every output, on a tool whose joint map flips and offsets joints."""
+    import copy
+
+    from surgipose.render.base import RenderSettings
+    from surgipose.tool import builtin_lnd
+    from surgipose.tool.model import JointMapping
+
+    tool = builtin_lnd()
+    tool = copy.copy(tool)
+    jm = tool.spec.joint_map
+    spec = copy.copy(tool.spec)
+    spec.joint_map = {"wrist_pitch": JointMapping(jm["wrist_pitch"].urdf_joint, -1.0, 0.1),
+                      "jaw_1": JointMapping(jm["jaw_1"].urdf_joint, 1.0, -0.05), "jaw_2": jm["jaw_2"]}
+    tool.spec = spec
+    tool._urdf_to_canon = {m.urdf_joint: (i, m) for i, m in enumerate(spec.joint_map[n] for n in
+                                                                      ("wrist_pitch", "jaw_1", "jaw_2"))}
+    tool._cache = {}
+    prims = get_primitives(builtin_lnd())
+    T, q, K = _views(tool, 2, 40, seed=5)
+    g = torch.Generator().manual_seed(2)
+    wts = [torch.randn(2, 40, 40, generator=g), torch.randn(2, 4, 40, 40, generator=g),
+           torch.randn(2, 40, 40, 3, generator=g), torch.randn(2, 40, 40, generator=g) * 20]
+    for use, tol in (([0, 1, 2], 2e-3), ([3], 5e-2)):
+        # depth at the fringe is a ratio of faint coverages, which the numba path culls below
+        # sigmoid(-16): its gradient agrees to a few per cent, the other outputs' to 0.2 %
+        res = {}
+        for backend in ("torch", "numba"):
+            Tp, qp = T.clone().requires_grad_(), q.clone().requires_grad_()
+            o = PrimitiveRenderer(tool, prims, backend).render(Tp, qp, K, (40, 40), RenderSettings())
+            outs = [o.alpha, o.part_alpha, o.rgb, o.depth]
+            sum((outs[i] * wts[i]).sum() for i in use).backward()
+            res[backend] = ([x.detach() for x in outs], Tp.grad, qp.grad)
+        assert res["torch"][0][0].max() > 0.9
+        for xn, xt in zip(res["numba"][0], res["torch"][0]):
+            assert float((xn - xt).abs().max()) < 3e-2
+        for gn, gt in zip(res["numba"][1:], res["torch"][1:]):
+            scale = float(gt.abs().max())
+            assert scale > 0 and float((gn - gt).abs().max()) < tol * scale, (use, float((gn - gt).abs().max()) / scale)
+    # alpha-only output (the scoring path) equals the full path's alpha
+    with torch.no_grad():
+        r = PrimitiveRenderer(tool, prims, "numba")
+        a1 = r.render(T, q, K, (40, 40), RenderSettings(want_rgb=False, want_parts=False, want_depth=False)).alpha
+        a2 = r.render(T, q, K, (40, 40)).alpha
+    assert float((a1 - a2).abs().max()) < 1e-9
+
+
 def test_builtin_primitives_are_the_mesh(tool):
     """The built-in tool's analytic model and its tessellated mesh give the same silhouette."""
     r = PrimitiveRenderer(tool, get_primitives(tool), "numba")

@@ -14,6 +14,7 @@ import torch
 
 AMBIENT = 0.35
 N_PARTS = 4
+CUT = 16.0      # a primitive whose edge is more than CUT sigma away (coverage < 1.1e-7) is skipped
 
 
 @nb.njit(cache=True, fastmath=False, inline="always")
@@ -45,14 +46,60 @@ def _prim(dx, dy, dz, ax, ay, az, ux, uy, uz, ra, rb, f, sigma):
 
 
 @nb.njit(cache=True, inline="always")
-def _active(bbox, bi, x, y, act):
-    """Indices of the primitives whose image box contains pixel (x, y) -> act[:n]; returns n."""
+def _active(lo, hi, x, act):
+    """Indices of the primitives whose footprint on this row contains pixel x -> act[:n]; returns n."""
     na = 0
-    for i in range(bbox.shape[1]):
-        if bbox[bi, i, 0] <= x <= bbox[bi, i, 2] and bbox[bi, i, 1] <= y <= bbox[bi, i, 3]:
+    for i in range(lo.shape[0]):
+        if lo[i] <= x <= hi[i]:
             act[na] = i
             na += 1
     return na
+
+
+@nb.njit(cache=True, inline="always")
+def _span_lin(c1, c0, a, b, lo, hi):
+    """Intersect [lo, hi] with {x : a <= c1 x + c0 <= b}."""
+    if abs(c1) < 1e-12:
+        if c0 < a or c0 > b:
+            return 1.0, 0.0
+        return lo, hi
+    x0, x1 = (a - c0) / c1, (b - c0) / c1
+    if x0 > x1:
+        x0, x1 = x1, x0
+    return max(lo, x0), min(hi, x1)
+
+
+@nb.njit(cache=True, inline="always")
+def _row_spans(fp, bi, y, W, lo, hi):
+    """Per primitive, the pixel range [lo, hi] of row y inside its image footprint (the 2-D stadium
+    around the projected segment, see _footprints); returns the row's overall (xmin, xmax)."""
+    xmin, xmax = W, -1
+    for i in range(fp.shape[1]):
+        u0, v0, u1, v1, R, full = fp[bi, i, 0], fp[bi, i, 1], fp[bi, i, 2], fp[bi, i, 3], fp[bi, i, 4], fp[bi, i, 5]
+        if full > 0.0:
+            a, b = 0.0, W - 1.0
+        else:
+            a, b = 1e30, -1e30
+            for (cx, cy) in ((u0, v0), (u1, v1)):
+                dyy = y - cy
+                if abs(dyy) <= R:
+                    h = math.sqrt(R * R - dyy * dyy)
+                    a, b = min(a, cx - h), max(b, cx + h)
+            L = math.sqrt((u1 - u0) ** 2 + (v1 - v0) ** 2)
+            if L > 1e-9:
+                ex, ey = (u1 - u0) / L, (v1 - v0) / L
+                # |n.(p - P0)| <= R and 0 <= e.(p - P0) <= L, with n = (-ey, ex), p = (x, y)
+                ra, rb = _span_lin(-ey, ex * (y - v0) + ey * u0, -R, R, -1e30, 1e30)
+                ra, rb = _span_lin(ex, ey * (y - v0) - ex * u0, 0.0, L, ra, rb)
+                if ra <= rb:
+                    a, b = min(a, ra), max(b, rb)
+        if a > b:
+            lo[i], hi[i] = 1, 0
+            continue
+        la, hb = int(math.floor(max(a, -1.0))), int(math.ceil(min(b, W * 1.0)))
+        lo[i], hi[i] = la, hb
+        xmin, xmax = min(xmin, max(la, 0)), max(xmax, min(hb, W - 1))
+    return xmin, xmax
 
 
 @nb.njit(cache=True, inline="always")
@@ -69,16 +116,26 @@ def _ray(Kinv, bi, x, y):
 def _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st):
     """Forward model of one pixel over its active primitives: coverage al, front depth z, shading sh
     and the intermediates st[i] = (s, interior, t, dist2, dist, r, da, du, den, e, h2>0, q<1) that the
-    backward pass needs.  Returns (alpha, reference depth of the most-covering primitive)."""
+    backward pass needs.  Primitives that cover the pixel by less than sigmoid(-CUT) (or lie behind
+    the camera) are dropped from act.  Returns (alpha, reference depth of the most-covering
+    primitive, number of primitives kept)."""
     prod = 1.0
     zref = 0.0
     amax = -1.0
+    nk = 0
     for k in range(na):
         i = act[k]
         ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
         ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
         da, du, den, s, interior, t, dist2, dist, r = _prim(dx, dy, dz, ax, ay, az, ux, uy, uz,
                                                              RA[bi, i], RB[bi, i], f, sigma)
+        if t <= 1e-6:
+            continue
+        e = (r - dist) * f / t
+        if e < -CUT * sigma:
+            continue
+        act[nk] = i
+        nk += 1
         st[i, 0] = s
         st[i, 1] = interior
         st[i, 2] = t
@@ -88,12 +145,6 @@ def _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
         st[i, 6] = da
         st[i, 7] = du
         st[i, 8] = den
-        if t <= 1e-6:
-            al[i] = 0.0
-            z[i] = 1e9
-            st[i, 9] = -1e30
-            continue
-        e = (r - dist) * f / t
         st[i, 9] = e
         a_ = 1.0 / (1.0 + math.exp(-e / sigma))
         al[i] = a_
@@ -111,7 +162,23 @@ def _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
         if a_ > amax:
             amax = a_
             zref = z[i]
-    return 1.0 - prod, zref
+    return 1.0 - prod, zref, nk
+
+
+@nb.njit(cache=True, inline="always")
+def _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma):
+    """Silhouette coverage only (the scoring path: no depth, occlusion or shading)."""
+    prod = 1.0
+    for k in range(na):
+        i = act[k]
+        ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
+        ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
+        _, _, _, _, _, t, _, dist, r = _prim(dx, dy, dz, ax, ay, az, ux, uy, uz, RA[bi, i], RB[bi, i], f, sigma)
+        if t > 1e-6:
+            e = (r - dist) * f / t
+            if e > -CUT * sigma:
+                prod *= 1.0 - 1.0 / (1.0 + math.exp(-e / sigma))
+    return 1.0 - prod
 
 
 @nb.njit(cache=True, inline="always")
@@ -129,7 +196,8 @@ def _visibility(al, z, act, na, zref, tau, E, clampd):
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
-def _forward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau, alpha_o, parts_o, rgb_o, depth_o):
+def _forward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau, alpha_o, parts_o, rgb_o, depth_o,
+             want_parts, want_rgb, want_depth):
     nB, P = A.shape[0], A.shape[1]
     for job in nb.prange(nB * H):
         bi = job // H
@@ -142,12 +210,20 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau, alpha_
         E = np.zeros(P)
         clampd = np.zeros(P)
         f = F[bi]
-        for x in range(W):
-            na = _active(bbox, bi, x, y, act)
+        lo = np.zeros(P, dtype=np.int64)
+        hi = np.zeros(P, dtype=np.int64)
+        xmin, xmax = _row_spans(bbox, bi, y, W, lo, hi)
+        for x in range(xmin, xmax + 1):
+            na = _active(lo, hi, x, act)
             if na == 0:
                 continue
             dx, dy, dz = _ray(Kinv, bi, x, y)
-            alpha, zref = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+            if not (want_parts or want_rgb or want_depth):
+                alpha_o[bi, y, x] = _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma)
+                continue
+            alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+            if na == 0:
+                continue
             S = _visibility(al, z, act, na, zref, tau, E, clampd)
             c0 = 0.0
             c1 = 0.0
@@ -156,16 +232,19 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau, alpha_
             for k in range(na):
                 i = act[k]
                 Wn = al[i] * E[i] / S
-                parts_o[bi, part[i], y, x] += alpha * Wn
+                if want_parts:
+                    parts_o[bi, part[i], y, x] += alpha * Wn
                 c0 += Wn * sh[i] * color[i, 0]
                 c1 += Wn * sh[i] * color[i, 1]
                 c2 += Wn * sh[i] * color[i, 2]
                 dep += Wn * z[i]
             alpha_o[bi, y, x] = alpha
-            rgb_o[bi, y, x, 0] = alpha * c0
-            rgb_o[bi, y, x, 1] = alpha * c1
-            rgb_o[bi, y, x, 2] = alpha * c2
-            depth_o[bi, y, x] = dep * dz
+            if want_rgb:
+                rgb_o[bi, y, x, 0] = alpha * c0
+                rgb_o[bi, y, x, 1] = alpha * c1
+                rgb_o[bi, y, x, 2] = alpha * c2
+            if want_depth:
+                depth_o[bi, y, x] = dep * dz
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
@@ -183,18 +262,25 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau,
         clampd = np.zeros(P)
         act = np.zeros(P, dtype=np.int64)
         st = np.zeros((P, 12))   # s, interior, t, dist2, dist, r, da, du, den, e, h2pos, q<1
-        for x in range(W):
-            na = _active(bbox, bi, x, y, act)
+        Ppart = np.zeros(N_PARTS)
+        lo = np.zeros(P, dtype=np.int64)
+        hi = np.zeros(P, dtype=np.int64)
+        xmin, xmax = _row_spans(bbox, bi, y, W, lo, hi)
+        for x in range(xmin, xmax + 1):
+            na = _active(lo, hi, x, act)
             if na == 0:
                 continue
             dx, dy, dz = _ray(Kinv, bi, x, y)
             # ---- forward recompute
-            alpha, zref = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+            alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+            if na == 0:
+                continue
             S = _visibility(al, z, act, na, zref, tau, E, clampd)
             Q0 = 0.0
             Q1 = 0.0
             Q2 = 0.0
-            Ppart = np.zeros(N_PARTS)
+            for p in range(N_PARTS):
+                Ppart[p] = 0.0
             for k in range(na):
                 i = act[k]
                 Wn = al[i] * E[i] / S
@@ -217,8 +303,6 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau,
                 sumWg += Wn * gW
             for k in range(na):
                 i = act[k]
-                if st[i, 9] < -1e29:
-                    continue
                 Wn = al[i] * E[i] / S
                 gc = g0 * color[i, 0] + g1 * color[i, 1] + g2 * color[i, 2]
                 gW = alpha * gPa[bi, part[i], y, x] + alpha * gc * sh[i] + gD * z[i]
@@ -294,78 +378,140 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau,
                 gRb_o[bi, y, i] += g_r * s
 
 
-def _bboxes(A, Bv, RA, RB, K, H, W, sigma):
-    """Conservative image bounding box (x0, y0, x1, y1) per (batch, primitive)."""
-    nB, P = A.shape[:2]
+def _footprints(A, Bv, RA, RB, K, H, W, sigma):
+    """Conservative image footprint per (batch, primitive): the projected segment end points
+    (u0, v0, u1, v1), a radius R (pixels) and a flag 'full' (cover the whole image: primitive near
+    or behind the camera, or not finite).  A perspective round cone lies inside the 2-D stadium of
+    radius R around its projected axis: R is the largest projected sphere radius, widened for
+    off-axis ellipse elongation (|p|^2 / z^2), plus 10 sigma + 2 px."""
     r = np.maximum(RA, RB)
     za, zb = A[..., 2], Bv[..., 2]
     zmin = np.minimum(za, zb)
     ok = zmin > r + 1e-4
     fx, fy, cx, cy = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 2, None], K[:, 1, 2, None]
     skew = K[:, 0, 1, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ua = fx * A[..., 0] / za + skew * A[..., 1] / za + cx
-        va = fy * A[..., 1] / za + cy
-        ub = fx * Bv[..., 0] / zb + skew * Bv[..., 1] / zb + cx
-        vb = fy * Bv[..., 1] / zb + cy
-        rpx = np.maximum(fx, fy) * r / np.maximum(zmin - r, 1e-9) + 10.0 * sigma + 2.0
-    bb = np.empty((nB, P, 4))
-    bb[..., 0] = np.minimum(ua, ub) - rpx
-    bb[..., 1] = np.minimum(va, vb) - rpx
-    bb[..., 2] = np.maximum(ua, ub) + rpx
-    bb[..., 3] = np.maximum(va, vb) + rpx
-    full = ~ok | ~np.isfinite(bb).all(-1)
-    bb[full] = (0, 0, W - 1, H - 1)
-    bb[..., [0, 2]] = np.clip(bb[..., [0, 2]], -1, W)
-    bb[..., [1, 3]] = np.clip(bb[..., [1, 3]], -1, H)
-    out = np.empty((nB, P, 4), dtype=np.int64)
-    out[..., 0] = np.floor(bb[..., 0])
-    out[..., 1] = np.floor(bb[..., 1])
-    out[..., 2] = np.ceil(bb[..., 2])
-    out[..., 3] = np.ceil(bb[..., 3])
+    fp = np.zeros(A.shape[:2] + (6,))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        fp[..., 0] = fx * A[..., 0] / za + skew * A[..., 1] / za + cx
+        fp[..., 1] = fy * A[..., 1] / za + cy
+        fp[..., 2] = fx * Bv[..., 0] / zb + skew * Bv[..., 1] / zb + cx
+        fp[..., 3] = fy * Bv[..., 1] / zb + cy
+        elong = np.maximum((A * A).sum(-1) / za**2, (Bv * Bv).sum(-1) / zb**2)
+        fp[..., 4] = np.maximum(fx, fy) * r / np.maximum(zmin - r, 1e-9) * elong + 10.0 * sigma + 2.0
+    full = ~ok | ~np.isfinite(fp[..., :5]).all(-1) | (np.abs(fp[..., :4]) > 1e6).any(-1)
+    fp[full, :5] = 0.0
+    fp[..., 5] = full
+    return fp
+
+
+def _run_forward(A, Bv, RA, RB, Kn, F, col, prt, H, W, sigma, tau, want_parts, want_rgb, want_depth):
+    """Kernel forward with outputs allocated only where wanted; returns the arrays and the kernel
+    state the backward needs."""
+    nB = A.shape[0]
+    Kinv = np.linalg.inv(Kn)
+    bbox = _footprints(A, Bv, RA, RB, Kn, H, W, sigma)
+    alpha = np.zeros((nB, H, W))
+    parts = np.zeros((nB, N_PARTS, H, W)) if want_parts else np.zeros((1, 1, 1, 1))
+    rgb = np.zeros((nB, H, W, 3)) if want_rgb else np.zeros((1, 1, 1, 1))
+    depth = np.zeros((nB, H, W)) if want_depth else np.zeros((1, 1, 1))
+    _forward(A, Bv, RA, RB, Kinv, F, col, prt, bbox, H, W, float(sigma), float(tau), alpha, parts, rgb, depth,
+             bool(want_parts), bool(want_rgb), bool(want_depth))
+    return (alpha, parts if want_parts else None, rgb if want_rgb else None, depth if want_depth else None), \
+        (A, Bv, RA, RB, Kinv, F, col, prt, bbox, H, W, float(sigma), float(tau))
+
+
+def _run_backward(state, gAl, gPa, gRgb, gDe):
+    A, Bv, RA, RB, Kinv, Fn, col, prt, bbox, H, W, sigma, tau = state
+    nB, P = A.shape[:2]
+    z = lambda g, shape: np.zeros(shape) if g is None else np.ascontiguousarray(g.detach().double().numpy())
+    gA = np.zeros((nB, H, P, 3))
+    gB = np.zeros((nB, H, P, 3))
+    gRa = np.zeros((nB, H, P))
+    gRb = np.zeros((nB, H, P))
+    _backward(A, Bv, RA, RB, Kinv, Fn, col, prt, bbox, H, W, sigma, tau, z(gAl, (nB, H, W)),
+              z(gPa, (nB, N_PARTS, H, W)), z(gRgb, (nB, H, W, 3)), z(gDe, (nB, H, W)), gA, gB, gRa, gRb)
+    return gA.sum(1), gB.sum(1), gRa.sum(1), gRb.sum(1)
+
+
+class PosedRenderFn(torch.autograd.Function):
+    """Pose + joints -> images in one step: numpy FK of the primitives, the numba kernels, and the
+    chain rule back to T_camera_shaft (as a 4x4 matrix) and q done by hand (joint screws), so the
+    real-time path has no per-link torch graph.  ``consts``: see :meth:`PrimitiveRenderer._posed_consts`."""
+
+    @staticmethod
+    def forward(ctx, T, q, K, consts, H, W, sigma, tau, want_parts, want_rgb, want_depth):
+        model, links, li, a_l, b_l, RA, RB, col, prt = consts
+        Tn = T.detach().double().numpy()
+        qn = q.detach().double().numpy()
+        Kn = np.ascontiguousarray(K.detach().double().numpy())
+        T_sl, screws = model.fk_links_jac(qn, links)
+        Tp = T_sl[:, li]                                                   # (B, P, 4, 4)
+        a_s = np.einsum("bpij,pj->bpi", Tp[..., :3, :3], a_l) + Tp[..., :3, 3]
+        b_s = np.einsum("bpij,pj->bpi", Tp[..., :3, :3], b_l) + Tp[..., :3, 3]
+        R, t = Tn[:, :3, :3], Tn[:, None, :3, 3]
+        A = np.ascontiguousarray(np.einsum("bij,bpj->bpi", R, a_s) + t)
+        Bv = np.ascontiguousarray(np.einsum("bij,bpj->bpi", R, b_s) + t)
+        nB = A.shape[0]
+        F = 0.5 * (Kn[:, 0, 0] + Kn[:, 1, 1])
+        outs, state = _run_forward(A, Bv, np.broadcast_to(RA, (nB, len(RA))).copy(),
+                                   np.broadcast_to(RB, (nB, len(RB))).copy(), Kn, F, col, prt, H, W, sigma, tau,
+                                   want_parts, want_rgb, want_depth)
+        ctx.state = state
+        ctx.geo = (R, a_s, b_s, screws, li)
+        ctx.dtype = T.dtype
+        empty = torch.zeros(0, dtype=T.dtype)
+        return tuple(torch.from_numpy(o).to(T.dtype) if o is not None else empty for o in outs)
+
+    @staticmethod
+    def backward(ctx, gAl, gPa, gRgb, gDe):
+        keep = lambda g: None if g is None or g.numel() == 0 else g
+        gA, gB, _, _ = _run_backward(ctx.state, keep(gAl), keep(gPa), keep(gRgb), keep(gDe))
+        R, a_s, b_s, screws, li = ctx.geo
+        nB = gA.shape[0]
+        gT = np.zeros((nB, 4, 4))
+        gT[:, :3, :3] = np.einsum("bpi,bpj->bij", gA, a_s) + np.einsum("bpi,bpj->bij", gB, b_s)
+        gT[:, :3, 3] = gA.sum(1) + gB.sum(1)
+        ga_s = np.einsum("bji,bpj->bpi", R, gA)                          # R^T g: shaft frame
+        gb_s = np.einsum("bji,bpj->bpi", R, gB)
+        gq = np.zeros((nB, 3))
+        mom_p = _cross(a_s, ga_s) + _cross(b_s, gb_s)                     # (B, P, 3) moments about the origin
+        g_p = ga_s + gb_s
+        for i, sign, jtype, down, w, o in screws:
+            sel = np.isin(li, down)
+            if not sel.any():
+                continue
+            gsum = g_p[:, sel].sum(1)
+            if jtype == "prismatic":
+                gq[:, i] += sign * (w * gsum).sum(1)
+            else:
+                mom = mom_p[:, sel].sum(1) - _cross(o, gsum)
+                gq[:, i] += sign * (w * mom).sum(1)
+        t = lambda x: torch.from_numpy(x).to(ctx.dtype)
+        return t(gT), t(gq), None, None, None, None, None, None, None, None, None
+
+
+def _cross(u, v):
+    """u x v over the last axis (np.cross is slow for small arrays)."""
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
+    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
+    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
     return out
 
 
 class _RenderFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, a, b, ra, rb, K, f, color, part, H, W, sigma, tau):
-        A = a.detach().double().numpy()
-        Bv = b.detach().double().numpy()
-        RA = ra.detach().double().numpy()
-        RB = rb.detach().double().numpy()
-        Kn = K.detach().double().numpy()
-        Kinv = np.linalg.inv(Kn)
-        Fn = f.detach().double().numpy()
-        col = color.detach().double().numpy()
-        prt = part.detach().numpy().astype(np.int64)
-        bbox = _bboxes(A, Bv, RA, RB, Kn, H, W, sigma)
-        nB = A.shape[0]
-        alpha = np.zeros((nB, H, W))
-        parts = np.zeros((nB, N_PARTS, H, W))
-        rgb = np.zeros((nB, H, W, 3))
-        depth = np.zeros((nB, H, W))
-        _forward(A, Bv, RA, RB, Kinv, Fn, col, prt, bbox, H, W, float(sigma), float(tau), alpha, parts, rgb, depth)
-        ctx.saved = (A, Bv, RA, RB, Kinv, Fn, col, prt, bbox, H, W, float(sigma), float(tau))
+        n = lambda x: np.ascontiguousarray(x.detach().double().numpy())
+        outs, ctx.state = _run_forward(n(a), n(b), n(ra), n(rb), n(K), n(f), n(color),
+                                       part.detach().numpy().astype(np.int64), H, W, sigma, tau, True, True, True)
         ctx.dtype = a.dtype
-        t = lambda x: torch.from_numpy(x).to(a.dtype)
-        return t(alpha), t(parts), t(rgb), t(depth)
+        return tuple(torch.from_numpy(o).to(a.dtype) for o in outs)
 
     @staticmethod
     def backward(ctx, gAl, gPa, gRgb, gDe):
-        A, Bv, RA, RB, Kinv, Fn, col, prt, bbox, H, W, sigma, tau = ctx.saved
-        nB, P = A.shape[:2]
-        z = lambda g, shape: np.zeros(shape) if g is None else np.ascontiguousarray(g.detach().double().numpy())
-        gAl = z(gAl, (nB, H, W))
-        gPa = z(gPa, (nB, N_PARTS, H, W))
-        gRgb = z(gRgb, (nB, H, W, 3))
-        gDe = z(gDe, (nB, H, W))
-        gA = np.zeros((nB, H, P, 3))
-        gB = np.zeros((nB, H, P, 3))
-        gRa = np.zeros((nB, H, P))
-        gRb = np.zeros((nB, H, P))
-        _backward(A, Bv, RA, RB, Kinv, Fn, col, prt, bbox, H, W, sigma, tau, gAl, gPa, gRgb, gDe, gA, gB, gRa, gRb)
-        t = lambda x: torch.from_numpy(x.sum(1)).to(ctx.dtype)
-        return t(gA), t(gB), t(gRa), t(gRb), None, None, None, None, None, None, None, None
+        t = lambda x: torch.from_numpy(x).to(ctx.dtype)
+        return tuple(t(g) for g in _run_backward(ctx.state, gAl, gPa, gRgb, gDe)) + (None,) * 8
 
 
 def render_numba(a, b, ra, rb, K, f, color, part, H, W, sigma, tau):

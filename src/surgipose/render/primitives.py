@@ -110,18 +110,28 @@ class PrimitiveRenderer:
         K = torch.as_tensor(K, dtype=dtype, device=device)
         K = K.expand(B, 3, 3) if K.ndim == 2 else K
         H, W = size
-        a, b, ra, rb = self.primitives_camera(T_camera_shaft, q)
-        c = self._consts(dtype, device)
-        f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
         if self.backend == "numba" and device.type == "cpu":
-            from ._numba_kernels import render_numba
+            # one fused step (numpy FK + kernels + hand-written chain rule); outputs not wanted are not computed
+            from ._numba_kernels import PosedRenderFn
 
-            alpha, parts, rgb, depth = render_numba(a, b, ra.expand(B, -1), rb.expand(B, -1), K, f, c["color"], c["part"],
-                                                    H, W, s.sigma_px, s.depth_tau)
+            alpha, parts, rgb, depth = PosedRenderFn.apply(T_camera_shaft.contiguous(), q.contiguous(), K,
+                                                           self._posed_consts(), int(H), int(W), s.sigma_px,
+                                                           s.depth_tau, s.want_parts, s.want_rgb, s.want_depth)
         else:
+            a, b, ra, rb = self.primitives_camera(T_camera_shaft, q)
+            c = self._consts(dtype, device)
+            f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
             alpha, parts, rgb, depth = render_torch(a, b, ra, rb, K, f, c["color"], c["part"], H, W, s.sigma_px, s.depth_tau)
         return RenderOutput(alpha, parts if s.want_parts else None, rgb if s.want_rgb else None,
                             depth if s.want_depth else None)
+
+    def _posed_consts(self):
+        if "posed" not in self._cache:
+            p = self.prims
+            f = lambda x: np.ascontiguousarray(x, dtype=np.float64)
+            self._cache["posed"] = (self.model, self._links, self._link_index, f(p.a), f(p.b), f(p.ra), f(p.rb),
+                                    f(p.color), np.asarray(p.part, dtype=np.int64))
+        return self._cache["posed"]
 
 
 def render_torch(a, b, ra, rb, K, f, color, part, H, W, sigma, tau):

@@ -243,6 +243,50 @@ class ToolModel:
             return {k: T[k] for k in links}
         return T
 
+    def fk_links_jac(self, q: np.ndarray, links: list[str]):
+        """Float64 numpy FK of ``links`` with the joint screws for analytic Jacobians (no autograd).
+
+        ``q``: (B, 3).  Returns ``T`` (B, L, 4, 4) = T_shaft_link and ``screws``: one entry per driven
+        URDF joint, ``(canonical joint index, sign, type, link indices downstream, w (B,3), o (B,3))``
+        with the joint axis w and a point o on it in the shaft frame, so that a point p fixed to a
+        downstream link moves as dp/dq_i = sign * w x (p - o) (revolute) or sign * w (prismatic)."""
+        q = np.asarray(q, dtype=np.float64)
+        B = q.shape[0]
+        key = ("np_consts",)
+        if key not in self._cache:
+            desc = {}
+            for j in self.joint_order:
+                desc[j.name] = (np.asarray(j.origin, float), np.asarray(j.axis, float) / np.linalg.norm(j.axis))
+            self._cache[key] = (desc, np_invert(self.spec.T_root_shaft))
+        desc, T_shaft_root = self._cache[key]
+        T = {self.root: np.broadcast_to(T_shaft_root, (B, 4, 4))}
+        moved_by: dict[str, list] = {self.root: []}
+        screws = []
+        for j in self.joint_order:
+            origin, axis = desc[j.name]
+            Tj = T[j.parent] @ origin
+            up = list(moved_by[j.parent])
+            if j.name in self._urdf_to_canon and j.type in ("revolute", "continuous", "prismatic"):
+                i, m = self._urdf_to_canon[j.name]
+                ang = m.sign * q[:, i] + m.offset
+                w = Tj[:, :3, :3] @ axis
+                M = np.zeros((B, 4, 4))
+                M[:, 3, 3] = 1.0
+                if j.type == "prismatic":
+                    M[:, :3, :3] = np.eye(3)
+                    M[:, :3, 3] = ang[:, None] * axis
+                else:
+                    M[:, :3, :3] = _rodrigues_np(ang[:, None] * axis)
+                screws.append([i, float(m.sign), j.type, [], w, Tj[:, :3, 3].copy()])
+                up.append(len(screws) - 1)
+                Tj = Tj @ M
+            T[j.child] = Tj
+            moved_by[j.child] = up
+        for li, ln in enumerate(links):
+            for s in moved_by[ln]:
+                screws[s][3].append(li)
+        return np.stack([T[ln] for ln in links], 1), [tuple(s) for s in screws]
+
     def fk_numpy(self, q) -> dict[str, np.ndarray]:
         out = self.fk(torch.as_tensor(np.asarray(q, dtype=float)))
         return {k: v.numpy() for k, v in out.items()}
@@ -310,3 +354,16 @@ def _cluster_to(v: np.ndarray, f: np.ndarray, max_faces: int):
         if hi / lo < 1.02:
             break
     return best
+
+
+def _rodrigues_np(v: np.ndarray) -> np.ndarray:
+    """Rotation matrices (B, 3, 3) from rotation vectors (B, 3)."""
+    th = np.linalg.norm(v, axis=-1)[:, None, None]
+    Kx = np.zeros(v.shape[:-1] + (3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    s = np.where(small, 1.0, np.sin(ths) / ths)
+    c = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+    return np.eye(3) + s * Kx + c * (Kx @ Kx)
