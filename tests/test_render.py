@@ -222,3 +222,47 @@ def test_refine_bad_input(tool):
     Tb[0, 2, 3] = -0.05
     with pytest.raises(RefineError, match="behind the camera"):
         refine(r, tool, K, Observation(full), Tb, q)
+
+
+@pytest.mark.parametrize("w_rgb", [0.0, 0.3])
+def test_gauss_newton_kernel_matches_autograd_and_finite_differences(tool, w_rgb):
+    """The one-pass normal equations (JtJ, Jtr, cost) used by Levenberg-Marquardt: Jtr equals the
+    autograd gradient of cost / 2 (silhouette and colour), the cost equals the rendered residuals,
+    and for the (smooth) silhouette residuals JtJ equals the finite-difference J^T J."""
+    from surgipose.refine import _apply
+    from surgipose.render.base import RenderSettings
+
+    r = PrimitiveRenderer(tool, get_primitives(tool), "numba")
+    T, q, K = random_views(tool, 1, 48, seed=3)[0]
+    rng = np.random.default_rng(0)
+    mask = (rng.random((48, 48)) > 0.5).astype(float)
+    tgt = rng.random((48, 48, 3)) * mask[..., None]
+    valid = np.ones((48, 48))
+    valid[:5] = 0
+    ws = 0.7
+    st = RenderSettings(sigma_px=0.7)
+
+    def resid(x):
+        Tn, qn = _apply(torch.tensor(T), torch.tensor(q), x[None])
+        o = r.render(Tn, qn, torch.tensor(K)[None], (48, 48), st)
+        v = torch.tensor(valid)
+        parts = [(ws * v * (o.alpha[0] - torch.tensor(mask))).ravel()]
+        if w_rgb:
+            parts.append((w_rgb * v[..., None] * (o.rgb[0] - torch.tensor(tgt))).ravel())
+        return torch.cat(parts)
+
+    JtJ, Jtr, cost, alpha = r.gauss_newton(T, q, K, mask, tgt if w_rgb else None, valid, ws, w_rgb, True)
+    x = torch.zeros(9, dtype=torch.float64, requires_grad=True)
+    res = resid(x)
+    (0.5 * (res @ res)).backward()
+    assert cost == pytest.approx(float(res @ res), rel=1e-9)
+    np.testing.assert_allclose(Jtr, x.grad.numpy(), rtol=1e-6, atol=1e-6 * np.abs(Jtr).max())
+    assert alpha.max() > 0.9
+    if not w_rgb:
+        h = [1e-6] * 3 + [1e-7] * 3 + [1e-6] * 3
+        with torch.no_grad():
+            J = torch.stack([(resid(torch.eye(9, dtype=torch.float64)[k] * h[k])
+                              - resid(-torch.eye(9, dtype=torch.float64)[k] * h[k])) / (2 * h[k]) for k in range(9)], 1)
+        np.testing.assert_allclose(JtJ, (J.T @ J).numpy(), rtol=1e-5, atol=1e-6 * np.abs(JtJ).max())
+    # cost-only pass (the LM trial step) gives the same cost
+    assert r.gauss_newton(T, q, K, mask, tgt if w_rgb else None, valid, ws, w_rgb, False)[2] == pytest.approx(cost)

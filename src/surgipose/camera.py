@@ -125,11 +125,31 @@ def crop_image(img: np.ndarray, x0: float, y0: float, w: float, h: float, out_si
         # box-filter downsampling that keeps the pixel-centre convention exactly: sample k x k
         # sub-pixels per output pixel (linear) and average them (warpAffine has no true INTER_AREA,
         # and an approximate one shifts edges -- a depth bias for silhouettes)
-        k = int(min(8, math.ceil(1.0 / min(sx, sy))))
+        k = _supersampling(sx, sy)
         sub = crop_image(src, x0, y0, w, h, (ow * k, oh * k), "linear")
-        shape = (oh, k, ow, k) + sub.shape[2:]
-        return sub.reshape(shape).mean(axis=(1, 3)).astype(sub.dtype)
+        # exact k x k box average (INTER_AREA is a plain box mean for an integer factor)
+        return cv2.resize(sub, (ow, oh), interpolation=cv2.INTER_AREA)
     # dst = (src - x0 + 0.5) * s - 0.5  =>  affine dst = s * src + (0.5*s - 0.5 - s*x0)
     M = np.array([[sx, 0, 0.5 * sx - 0.5 - sx * x0], [0, sy, 0.5 * sy - 0.5 - sy * y0]], dtype=np.float64)
     inter = {"area": cv2.INTER_LINEAR, "linear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}[interpolation]
     return cv2.warpAffine(src, M, (ow, oh), flags=inter, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _supersampling(sx: float, sy: float) -> int:
+    return int(min(8, math.ceil(1.0 / min(sx, sy)))) if min(sx, sy) < 1.0 else 1
+
+
+def crop_valid(image_hw, x0: float, y0: float, w: float, h: float, out_size) -> np.ndarray:
+    """Pixels of the :func:`crop_image` ("area") crop whose samples all lie inside the image, computed
+    per axis (equal to cropping an all-ones image and keeping the pixels > 0.999)."""
+    H, W = image_hw
+    ow, oh = (out_size, out_size) if isinstance(out_size, int) else out_size
+    sx, sy = ow / w, oh / h
+    k = _supersampling(sx, sy)
+
+    def axis(n_out, s, o, n_src):
+        sub = (np.arange(n_out * k) + 0.5) / (s * k) - 0.5 + o      # source coordinate of each sample
+        ok = (sub >= -1e-6) & (sub <= n_src - 1 + 1e-6)
+        return ok.reshape(n_out, k).all(1)
+
+    return axis(oh, sy, y0, H)[:, None] & axis(ow, sx, x0, W)[None, :]

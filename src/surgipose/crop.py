@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .camera import Camera, crop_image
+from .camera import Camera, crop_image, crop_valid
 from .objective import Observation
 
 
@@ -62,10 +62,10 @@ def make_observation(camera: Camera, mask: np.ndarray, image: np.ndarray | None,
     x0, y0, w, h = window
     cam = camera.crop(x0, y0, w, h, size)
     m = crop_image(mask.astype(np.float32), x0, y0, w, h, size, "area")
-    valid = crop_image(np.ones(mask.shape, np.float32), x0, y0, w, h, size, "area") > 0.999
+    valid = crop_valid(mask.shape, x0, y0, w, h, size)
     rgb = None
     if image is not None:
-        img = image.astype(np.float32) / (255.0 if image.dtype == np.uint8 else 1.0)
+        img = image if image.dtype == np.float32 else _float_image(image)
         rgb = torch.as_tensor(crop_image(img, x0, y0, w, h, size, "area"), dtype=dtype, device=device)
     obs = Observation(torch.as_tensor(m, dtype=dtype, device=device), rgb,
                       torch.as_tensor(valid, device=device))
@@ -77,6 +77,8 @@ def make_views(camera: Camera, mask: np.ndarray, image: np.ndarray | None, dista
     """Two crops of one frame: the whole mask (shaft axis) and the distal end (wrist, jaws).
     -> (list of K tensors, list of Observations, list of windows)."""
     Ks, obs, wins = [], [], []
+    if image is not None:
+        image = _float_image(image)          # once for both crops
     for win, size in ((mask_window(mask, margin=1.1), full_size), (distal_window(mask), distal_size)):
         o, K, _ = make_observation(camera, mask, image, win, size, dtype)
         if parts is not None:
@@ -87,3 +89,10 @@ def make_views(camera: Camera, mask: np.ndarray, image: np.ndarray | None, dista
         obs.append(o)
         wins.append(win)
     return Ks, obs, wins
+
+
+def _float_image(image: np.ndarray) -> np.ndarray:
+    """float32 in [0, 1] (uint8 images are scaled by 1/255)."""
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) * np.float32(1.0 / 255.0)
+    return image.astype(np.float32, copy=False)

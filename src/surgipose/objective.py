@@ -100,9 +100,14 @@ def hard_iou(renderer, T, q, K, obs: Observation) -> float:
     with torch.no_grad():
         out = renderer.render(T.reshape(1, 4, 4), q.reshape(1, 3), K, tuple(obs.mask.shape),
                               RenderSettings(want_rgb=False, want_parts=False, want_depth=False))
-        a = out.alpha[0] > 0.5
-        m = obs.mask > 0.5
-        if obs.valid is not None:
-            a, m = a & obs.valid, m & obs.valid
-        u = (a | m).sum()
-        return float((a & m).sum()) / float(u) if u > 0 else 0.0
+        return hard_iou_of(out.alpha[0], obs)
+
+
+def hard_iou_of(alpha: torch.Tensor, obs: Observation) -> float:
+    """IoU of a rendered silhouette (H, W) thresholded at 0.5 with the observed mask over valid pixels."""
+    a = alpha > 0.5
+    m = obs.mask > 0.5
+    if obs.valid is not None:
+        a, m = a & obs.valid, m & obs.valid
+    u = (a | m).sum()
+    return float((a & m).sum()) / float(u) if u > 0 else 0.0

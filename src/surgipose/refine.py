@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from .geometry import axis_angle_to_matrix
-from .objective import LossWeights, Observation, loss_terms, total_loss
-from .render.base import RenderSettings
+from .objective import LossWeights, Observation, hard_iou_of, loss_terms, total_loss
+from .render.base import RenderOutput, RenderSettings
 
 
 @dataclass
@@ -236,6 +236,7 @@ class LMConfig:
     max_iters: int = 8
     lam0: float = 1e-3
     tol: float = 1e-7                 # stop when the relative cost decrease is below tol
+    jacobian: str = "analytic"        # "analytic" (renderers with a Gauss-Newton kernel) or "fd"
     steps: tuple = (5e-4, 2e-5, 4e-5, 1e-3)     # FD steps: rotation rad, lateral m, depth m, joints rad
     w_sil: float = 1.0
     w_rgb: float = 0.3
@@ -282,42 +283,71 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
     if T0[2, 3] <= 0:
         raise RefineError("the hypothesis puts the tool behind the camera (z <= 0)")
 
-    def resid(T, q):
-        return torch.cat([_residuals(renderer.render(T, q, k, tuple(o.mask.shape), cfg.render), o, cfg)
-                          / math.sqrt(len(views)) for k, o in views], 1)
     lim = model.spec.limits
     q0 = lim.project(q0)
-    h = torch.tensor([cfg.steps[0]] * 3 + [cfg.steps[1]] * 2 + [cfg.steps[2]] + [cfg.steps[3]] * 3, dtype=dtype)
+    nv = len(views)
+    analytic = (getattr(renderer, "has_gauss_newton", False) and cfg.jacobian == "analytic"
+                and not (cfg.w_parts > 0 and any(o.parts is not None for _, o in views)))
+
+    if analytic:
+        # normal equations straight from the kernel (exact derivatives, no J in memory)
+        def lm_eval(T, q, want_j):
+            JtJ, g, cost, alphas = np.zeros((9, 9)), np.zeros(9), 0.0, []
+            for k, o in views:
+                v = o.valid.double() if o.valid is not None else torch.ones_like(o.mask)
+                npx = float(v.sum().clamp_min(1))
+                use_rgb = cfg.w_rgb > 0 and o.rgb is not None
+                tgt = (o.rgb * o.mask[..., None]).numpy() if use_rgb else None
+                a, b, c, al = renderer.gauss_newton(T.numpy(), q.numpy(), k.numpy(), o.mask.numpy(), tgt, v.numpy(),
+                                                    math.sqrt(cfg.w_sil / (npx * nv)),
+                                                    math.sqrt(cfg.w_rgb / (3 * npx * nv)) if use_rgb else 0.0,
+                                                    want_j, cfg.render.sigma_px, cfg.render.depth_tau)
+                JtJ, g, cost = JtJ + a, g + b, cost + c
+                alphas.append(torch.from_numpy(al))
+            return (JtJ, g) if want_j else None, cost, alphas
+    else:
+        h = torch.tensor([cfg.steps[0]] * 3 + [cfg.steps[1]] * 2 + [cfg.steps[2]] + [cfg.steps[3]] * 3, dtype=dtype)
+
+        def resid(T, q, keep=False):
+            outs = [renderer.render(T, q, k, tuple(o.mask.shape), cfg.render) for k, o in views]
+            r = torch.cat([_residuals(out, o, cfg) / math.sqrt(nv) for out, (_, o) in zip(outs, views)], 1)
+            return (r, outs) if keep else r
+
+        def lm_eval(T, q, want_j):
+            r, outs = resid(T[None], q[None], keep=True)
+            r = r[0]
+            ne = None
+            if want_j:
+                Tp, qp = _apply(T, q, torch.diag(h))
+                J = ((resid(Tp, qp) - r) / h[:, None]).T           # (N, 9) forward differences
+                ne = ((J.T @ J).numpy(), (J.T @ r).numpy())
+            return ne, float(r @ r), [o.alpha[0] for o in outs]
+
     lam = cfg.lam0
     hist, reason, it = [], "max_iters", 0
     Tc, qc = T0, q0
     with torch.no_grad():
-        r0 = resid(Tc[None], qc[None])[0]
-        cost = float(r0 @ r0)
+        ne, cost, alphas = lm_eval(Tc, qc, True)
         hist.append(cost)
         for it in range(1, cfg.max_iters + 1):
-            X = torch.cat([torch.zeros(1, 9, dtype=dtype), torch.diag(h)])
-            T, q = _apply(Tc, qc, X)
-            rs = resid(T, q)
-            r = rs[0]
-            J = ((rs[1:] - r) / h[:, None]).T                      # (N, 9)
-            JtJ = J.T @ J
-            g = J.T @ r
+            if ne is None:
+                ne = lm_eval(Tc, qc, True)[0]
+            JtJ, g = ne
             improved = False
             for _ in range(6):
-                A = JtJ + lam * torch.diag(torch.diag(JtJ).clamp_min(1e-12))
+                A = JtJ + lam * np.diag(np.maximum(np.diag(JtJ), 1e-12))
                 try:
-                    dx = -torch.linalg.solve(A, g)
-                except RuntimeError:
+                    dx = -np.linalg.solve(A, g)
+                except np.linalg.LinAlgError:
                     lam *= 10
                     continue
-                Tn, qn = _apply(Tc, qc, dx[None])
+                Tn, qn = _apply(Tc, qc, torch.from_numpy(dx)[None])
                 qn = lim.project(qn)
-                rn = resid(Tn, qn)[0]
-                cn = float(rn @ rn)
+                # the analytic pass gives the next normal equations with the cost (the last needs none)
+                ne_n, cn, al_n = lm_eval(Tn[0], qn[0], analytic and it < cfg.max_iters)
                 if math.isfinite(cn) and cn < cost:
                     rel = (cost - cn) / max(cost, 1e-30)
-                    Tc, qc, cost = Tn[0], qn[0], cn
+                    Tc, qc, cost, ne, alphas = Tn[0], qn[0], cn, ne_n, al_n
                     lam = max(lam / 3, 1e-7)
                     improved = True
                     break
@@ -329,10 +359,12 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
             if rel < cfg.tol:
                 reason = "converged"
                 break
-        # report the silhouette term at the final state (cheap: no colour / SSIM)
-        terms = {k: v.detach() for k, v in _view_terms(renderer, views, Tc[None], qc[None], LossWeights(rgb=0.0),
-                                                       RenderSettings(want_rgb=False, want_parts=False,
-                                                                      want_depth=False)).items()}
+        # silhouette terms and the hard IoU of the last crop at the final state, from its render
+        terms = {}
+        for al, (_, o) in zip(alphas, views):
+            for k, v in loss_terms(RenderOutput(al[None], None, None, None), o, LossWeights(rgb=0.0)).items():
+                terms[k] = terms.get(k, 0.0) + v / nv
+        terms["hard_iou"] = torch.tensor([hard_iou_of(alphas[-1], views[-1][1])])
     ok = np.array([math.isfinite(cost) and bool(torch.isfinite(Tc).all()) and float(Tc[2, 3]) > 0])
     return RefineResult(Tc[None], qc[None], torch.tensor([cost]), terms, np.array(hist)[:, None], np.array([it]),
                         [reason], ok)

@@ -117,7 +117,10 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             else:
                 res = refine(renderer, model, Ks, obs, torch.tensor(T_pred, dtype=torch.float32)[None],
                              torch.tensor(prev[1], dtype=torch.float32)[None], cfg.refine)
-            iou = hard_iou(renderer, res.T_camera_shaft[0].float(), res.q[0].float(), Ks[-1], obs[-1])
+            if "hard_iou" in res.terms:      # LM reports it from its final render
+                iou = float(res.terms["hard_iou"][0])
+            else:
+                iou = hard_iou(renderer, res.T_camera_shaft[0].float(), res.q[0].float(), Ks[-1], obs[-1])
             if res.ok[0] and iou >= cfg.min_iou:
                 tracked = ("tracked", res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(),
                            float(res.loss[0]), iou, int(res.iterations[0]))

@@ -320,62 +320,195 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau,
                     if j != i:
                         pe *= 1.0 - al[j]
                 g_al += gal_tot * pe
-                s, interior, t, dist2, dist, r = st[i, 0], st[i, 1], st[i, 2], st[i, 3], st[i, 4], st[i, 5]
-                da, du, den, e = st[i, 6], st[i, 7], st[i, 8], st[i, 9]
-                a_ = al[i]
-                g_e = g_al * a_ * (1.0 - a_) / sigma
-                # e = (r - dist) f / t
-                g_r = g_e * f / t
-                g_dist = -g_e * f / t
-                g_t = -g_e * e / t
-                # z = t - sqrt(h2 + 0.04 r^2), h2 = max(r^2 - dist2, 0)
-                h2 = r * r - dist2
-                if h2 < 0.0:
-                    h2 = 0.0
-                sq = math.sqrt(h2 + 0.04 * r * r)
-                g_t += g_z
-                g_h2 = -g_z / (2.0 * sq)
-                g_r += -g_z * 0.04 * r / sq
-                g_dist2 = g_dist / (2.0 * dist)
-                if st[i, 10] > 0.0:
-                    g_r += g_h2 * 2.0 * r
-                    g_dist2 -= g_h2
-                # shade = amb + (1 - amb)(1 - min(dist2 / r^2, 1))
-                if st[i, 11] > 0.0:
-                    g_dist2 += -g_sh * (1.0 - AMBIENT) / (r * r)
-                    g_r += g_sh * (1.0 - AMBIENT) * 2.0 * dist2 / (r * r * r)
-                if dist2 <= 1e-18:
-                    g_dist2 = 0.0
-                # geometry: t = da + s du; dist2 = |c|^2 - t^2, c = A + s U; r = ra + s (rb - ra)
-                ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
-                ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
-                cx, cy, cz = ax + s * ux, ay + s * uy, az + s * uz
-                wx, wy, wz = cx - t * dx, cy - t * dy, cz - t * dz      # c - t d
-                g_s = g_t * du + g_dist2 * 2.0 * (wx * ux + wy * uy + wz * uz) + g_r * (RB[bi, i] - RA[bi, i])
-                gAx = g_t * dx + g_dist2 * 2.0 * wx
-                gAy = g_t * dy + g_dist2 * 2.0 * wy
-                gAz = g_t * dz + g_dist2 * 2.0 * wz
-                gUx = g_t * s * dx + g_dist2 * 2.0 * s * wx
-                gUy = g_t * s * dy + g_dist2 * 2.0 * s * wy
-                gUz = g_t * s * dz + g_dist2 * 2.0 * s * wz
-                if interior > 0.0:
-                    # s = (da du - au) / den
-                    gAx += g_s * (dx * du - ux) / den
-                    gAy += g_s * (dy * du - uy) / den
-                    gAz += g_s * (dz * du - uz) / den
-                    nx, ny, nz = da * dx - ax, da * dy - ay, da * dz - az          # dN/dU
-                    ex, ey, ez = 2.0 * (ux - du * dx), 2.0 * (uy - du * dy), 2.0 * (uz - du * dz)  # dden/dU
-                    gUx += g_s * (nx - s * ex) / den
-                    gUy += g_s * (ny - s * ey) / den
-                    gUz += g_s * (nz - s * ez) / den
-                gA_o[bi, y, i, 0] += gAx - gUx
-                gA_o[bi, y, i, 1] += gAy - gUy
-                gA_o[bi, y, i, 2] += gAz - gUz
-                gB_o[bi, y, i, 0] += gUx
-                gB_o[bi, y, i, 1] += gUy
-                gB_o[bi, y, i, 2] += gUz
-                gRa_o[bi, y, i] += g_r * (1.0 - s)
-                gRb_o[bi, y, i] += g_r * s
+                g_e = g_al * al[i] * (1.0 - al[i]) / sigma
+                g_t, g_dist2, g_r = _scalar_grads(g_e, g_z, g_sh, st, i, f)
+                gAx, gAy, gAz, gBx, gBy, gBz, g_ra, g_rb = _geom_grad(g_t, g_dist2, g_r, st, i, A, Bv, RA, RB, bi,
+                                                                      dx, dy, dz)
+                gA_o[bi, y, i, 0] += gAx
+                gA_o[bi, y, i, 1] += gAy
+                gA_o[bi, y, i, 2] += gAz
+                gB_o[bi, y, i, 0] += gBx
+                gB_o[bi, y, i, 1] += gBy
+                gB_o[bi, y, i, 2] += gBz
+                gRa_o[bi, y, i] += g_ra
+                gRb_o[bi, y, i] += g_rb
+
+
+@nb.njit(cache=True, inline="always")
+def _scalar_grads(g_e, g_z, g_sh, st, i, f):
+    """(dL/de, dL/dz, dL/dshade) of primitive i at this pixel -> (dL/dt, dL/ddist2, dL/dr)."""
+    t, dist2, dist, r, e = st[i, 2], st[i, 3], st[i, 4], st[i, 5], st[i, 9]
+    # e = (r - dist) f / t
+    g_r = g_e * f / t
+    g_dist = -g_e * f / t
+    g_t = -g_e * e / t
+    # z = t - sqrt(h2 + 0.04 r^2), h2 = max(r^2 - dist2, 0)
+    h2 = r * r - dist2
+    if h2 < 0.0:
+        h2 = 0.0
+    sq = math.sqrt(h2 + 0.04 * r * r)
+    g_t += g_z
+    g_h2 = -g_z / (2.0 * sq)
+    g_r += -g_z * 0.04 * r / sq
+    g_dist2 = g_dist / (2.0 * dist)
+    if st[i, 10] > 0.0:
+        g_r += g_h2 * 2.0 * r
+        g_dist2 -= g_h2
+    # shade = amb + (1 - amb)(1 - min(dist2 / r^2, 1))
+    if st[i, 11] > 0.0:
+        g_dist2 += -g_sh * (1.0 - AMBIENT) / (r * r)
+        g_r += g_sh * (1.0 - AMBIENT) * 2.0 * dist2 / (r * r * r)
+    if dist2 <= 1e-18:
+        g_dist2 = 0.0
+    return g_t, g_dist2, g_r
+
+
+@nb.njit(cache=True, inline="always")
+def _geom_grad(g_t, g_dist2, g_r, st, i, A, Bv, RA, RB, bi, dx, dy, dz):
+    """(dL/dt, dL/ddist2, dL/dr) -> gradients w.r.t. the end points A, B (camera frame) and radii."""
+    s, interior, t = st[i, 0], st[i, 1], st[i, 2]
+    da, du, den = st[i, 6], st[i, 7], st[i, 8]
+    # geometry: t = da + s du; dist2 = |c|^2 - t^2, c = A + s U; r = ra + s (rb - ra)
+    ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
+    ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
+    cx, cy, cz = ax + s * ux, ay + s * uy, az + s * uz
+    wx, wy, wz = cx - t * dx, cy - t * dy, cz - t * dz      # c - t d
+    g_s = g_t * du + g_dist2 * 2.0 * (wx * ux + wy * uy + wz * uz) + g_r * (RB[bi, i] - RA[bi, i])
+    gAx = g_t * dx + g_dist2 * 2.0 * wx
+    gAy = g_t * dy + g_dist2 * 2.0 * wy
+    gAz = g_t * dz + g_dist2 * 2.0 * wz
+    gUx = g_t * s * dx + g_dist2 * 2.0 * s * wx
+    gUy = g_t * s * dy + g_dist2 * 2.0 * s * wy
+    gUz = g_t * s * dz + g_dist2 * 2.0 * s * wz
+    if interior > 0.0:
+        # s = (da du - au) / den
+        gAx += g_s * (dx * du - ux) / den
+        gAy += g_s * (dy * du - uy) / den
+        gAz += g_s * (dz * du - uz) / den
+        nx, ny, nz = da * dx - ax, da * dy - ay, da * dz - az          # dN/dU
+        ex, ey, ez = 2.0 * (ux - du * dx), 2.0 * (uy - du * dy), 2.0 * (uz - du * dz)  # dden/dU
+        gUx += g_s * (nx - s * ex) / den
+        gUy += g_s * (ny - s * ey) / den
+        gUz += g_s * (nz - s * ez) / den
+    return gAx - gUx, gAy - gUy, gAz - gUz, gUx, gUy, gUz, g_r * (1.0 - s), g_r * s
+
+
+@nb.njit(cache=True, parallel=True, fastmath=False)
+def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, bbox, H, W, sigma, tau, M, mask, tgt, valid, w_sil, w_rgb,
+                  want_j, alpha_o, JtJ_o, Jtr_o, cost_o):
+    """Gauss-Newton normal equations of the pixel residuals in one pass, without materialising J.
+
+    Residuals per pixel: w_sil * valid * (alpha - mask) and, when w_rgb > 0, w_rgb * valid *
+    (rgb_c - tgt_c).  M (B, P, 6, 9): d(A_i, B_i)/d state of each primitive.  Per (batch, row):
+    JtJ_o (9 x 9), Jtr_o (9) and cost_o (sum of squared residuals); alpha_o (B, H, W) the silhouette.
+    With want_j False only the cost and alpha are computed (the LM trial step)."""
+    nB, P = A.shape[0], A.shape[1]
+    use_rgb = w_rgb > 0.0
+    for job in nb.prange(nB * H):
+        bi = job // H
+        y = job % H
+        f = F[bi]
+        al = np.zeros(P)
+        z = np.zeros(P)
+        sh = np.zeros(P)
+        E = np.zeros(P)
+        clampd = np.zeros(P)
+        act = np.zeros(P, dtype=np.int64)
+        st = np.zeros((P, 12))
+        lo = np.zeros(P, dtype=np.int64)
+        hi = np.zeros(P, dtype=np.int64)
+        G = np.zeros((3, 9))         # d(e, z, shade)/d state of one primitive
+        Jr = np.zeros((4, 9))        # rows: alpha, r, g, b
+        res = np.zeros(4)
+        coef = np.zeros((4, 3))
+        jtj = np.zeros((9, 9))
+        jtr = np.zeros(9)
+        cost = 0.0
+        xmin, xmax = _row_spans(bbox, bi, y, W, lo, hi)
+        for x in range(W):
+            v = valid[y, x]
+            if v == 0.0:
+                continue
+            na = 0
+            if xmin <= x <= xmax:
+                na = _active(lo, hi, x, act)
+            alpha = 0.0
+            Q0 = 0.0
+            Q1 = 0.0
+            Q2 = 0.0
+            S = 1.0
+            dx, dy, dz = 0.0, 0.0, 1.0
+            if na > 0:
+                dx, dy, dz = _ray(Kinv, bi, x, y)
+                alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+            if na > 0:
+                if use_rgb:
+                    S = _visibility(al, z, act, na, zref, tau, E, clampd)
+                    for k in range(na):
+                        i = act[k]
+                        Wn = al[i] * E[i] / S
+                        Q0 += Wn * sh[i] * color[i, 0]
+                        Q1 += Wn * sh[i] * color[i, 1]
+                        Q2 += Wn * sh[i] * color[i, 2]
+                alpha_o[bi, y, x] = alpha
+            nres = 1
+            res[0] = w_sil * v * (alpha - mask[y, x])
+            if use_rgb:
+                nres = 4
+                res[1] = w_rgb * v * (alpha * Q0 - tgt[y, x, 0])
+                res[2] = w_rgb * v * (alpha * Q1 - tgt[y, x, 1])
+                res[3] = w_rgb * v * (alpha * Q2 - tgt[y, x, 2])
+            for o in range(nres):
+                cost += res[o] * res[o]
+            if not want_j or na == 0:
+                continue
+            for o in range(nres):
+                for c in range(9):
+                    Jr[o, c] = 0.0
+            for k in range(na):
+                i = act[k]
+                pe = 1.0
+                for kk in range(na):
+                    j = act[kk]
+                    if j != i:
+                        pe *= 1.0 - al[j]
+                dal = al[i] * (1.0 - al[i]) / sigma            # d al_i / d e_i
+                # d output / d (e_i, z_i, shade_i)
+                coef[0, 0] = w_sil * v * pe * dal
+                coef[0, 1] = 0.0
+                coef[0, 2] = 0.0
+                if use_rgb:
+                    Qs = (Q0, Q1, Q2)
+                    for c in range(3):
+                        diff = (sh[i] * color[i, c] - Qs[c]) / S
+                        dw_dz = 0.0 if clampd[i] > 0.0 else -al[i] * E[i] / tau
+                        coef[1 + c, 0] = w_rgb * v * (pe * Qs[c] + alpha * diff * E[i]) * dal
+                        coef[1 + c, 1] = w_rgb * v * alpha * diff * dw_dz
+                        coef[1 + c, 2] = w_rgb * v * alpha * (al[i] * E[i] / S) * color[i, c]
+                # d (e, z, shade) / d (A_i, B_i), contracted with M_i -> G (3 x 9)
+                for bas in range(3):
+                    g_t, g_dist2, g_r = _scalar_grads(1.0 if bas == 0 else 0.0, 1.0 if bas == 1 else 0.0,
+                                                      1.0 if bas == 2 else 0.0, st, i, f)
+                    g6 = _geom_grad(g_t, g_dist2, g_r, st, i, A, Bv, RA, RB, bi, dx, dy, dz)
+                    for c in range(9):
+                        acc = 0.0
+                        for m in range(6):
+                            acc += g6[m] * M[bi, i, m, c]
+                        G[bas, c] = acc
+                for o in range(nres):
+                    for c in range(9):
+                        Jr[o, c] += coef[o, 0] * G[0, c] + coef[o, 1] * G[1, c] + coef[o, 2] * G[2, c]
+            for o in range(nres):
+                for c in range(9):
+                    jtr[c] += Jr[o, c] * res[o]
+                    for c2 in range(c, 9):
+                        jtj[c, c2] += Jr[o, c] * Jr[o, c2]
+        for c in range(9):
+            Jtr_o[bi, y, c] = jtr[c]
+            for c2 in range(c, 9):
+                JtJ_o[bi, y, c, c2] = jtj[c, c2]
+                JtJ_o[bi, y, c2, c] = jtj[c, c2]
+        cost_o[bi, y] = cost
 
 
 def _footprints(A, Bv, RA, RB, K, H, W, sigma):
@@ -477,7 +610,7 @@ class PosedRenderFn(torch.autograd.Function):
         mom_p = _cross(a_s, ga_s) + _cross(b_s, gb_s)                     # (B, P, 3) moments about the origin
         g_p = ga_s + gb_s
         for i, sign, jtype, down, w, o in screws:
-            sel = np.isin(li, down)
+            sel = down[li]
             if not sel.any():
                 continue
             gsum = g_p[:, sel].sum(1)
@@ -518,3 +651,50 @@ def render_numba(a, b, ra, rb, K, f, color, part, H, W, sigma, tau):
     """Same signature/outputs as render_torch (ra, rb as (B, P)); autograd to a, b, ra, rb."""
     return _RenderFn.apply(a.contiguous(), b.contiguous(), ra.contiguous(), rb.contiguous(), K, f, color, part,
                            int(H), int(W), sigma, tau)
+
+
+def _skew(v):
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    S = np.zeros(v.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return S
+
+
+def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, tgt, valid, w_sil, w_rgb, want_j,
+                      sigma, tau):
+    """See :meth:`PrimitiveRenderer.gauss_newton`."""
+    T_sl, screws = model.fk_links_jac(q0[None], links)
+    Tp = T_sl[0, li]                                                   # (P, 4, 4)
+    R0, t0 = T0[:3, :3], T0[:3, 3]
+    P = len(li)
+    M = np.zeros((1, P, 6, 9))
+    ends = []
+    for e, pl in enumerate((a_l, b_l)):
+        p_s = np.einsum("pij,pj->pi", Tp[:, :3, :3], pl) + Tp[:, :3, 3]      # shaft frame
+        v = p_s @ R0.T                                                   # R0 p_s
+        ends.append(v + t0)
+        M[0, :, 3 * e:3 * e + 3, 0:3] = -_skew(v)                        # d/d omega (left increment)
+        M[0, :, 3 * e:3 * e + 3, 3:6] = np.eye(3)
+        for i, sign, jtype, down, w, o in screws:
+            sel = down[li]
+            if jtype == "prismatic":
+                d = np.broadcast_to(w[0], p_s.shape)
+            else:
+                d = _cross(np.broadcast_to(w[0], p_s.shape), p_s - o[0])
+            M[0, sel, 3 * e:3 * e + 3, 6 + i] += sign * (d[sel] @ R0.T)
+    A = np.ascontiguousarray(ends[0][None])
+    Bv = np.ascontiguousarray(ends[1][None])
+    H, W = mask.shape
+    Kn = K[None]
+    fp = _footprints(A, Bv, RA[None], RB[None], Kn, H, W, sigma)
+    alpha = np.zeros((1, H, W))
+    JtJ = np.zeros((1, H, 9, 9))
+    Jtr = np.zeros((1, H, 9))
+    cost = np.zeros((1, H))
+    if tgt is None:
+        tgt, w_rgb = np.zeros((1, 1, 3)), 0.0
+    _gauss_newton(A, Bv, np.ascontiguousarray(RA[None]), np.ascontiguousarray(RB[None]), np.linalg.inv(Kn),
+                  np.array([0.5 * (K[0, 0] + K[1, 1])]), col, fp, H, W, sigma, tau, M, np.ascontiguousarray(mask),
+                  np.ascontiguousarray(tgt), np.ascontiguousarray(valid), w_sil, w_rgb, want_j, alpha, JtJ, Jtr, cost)
+    return JtJ[0].sum(0), Jtr[0].sum(0), float(cost.sum()), alpha[0]

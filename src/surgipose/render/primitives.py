@@ -125,6 +125,25 @@ class PrimitiveRenderer:
         return RenderOutput(alpha, parts if s.want_parts else None, rgb if s.want_rgb else None,
                             depth if s.want_depth else None)
 
+    @property
+    def has_gauss_newton(self) -> bool:
+        return self.backend == "numba"
+
+    def gauss_newton(self, T0, q0, K, mask, tgt_rgb, valid, w_sil: float, w_rgb: float, want_j: bool = True,
+                     sigma_px: float = 0.7, depth_tau: float = 0.5e-3):
+        """Normal equations of the pixel residuals w_sil * valid * (alpha - mask) and w_rgb * valid *
+        (rgb - tgt_rgb) for ONE state, w.r.t. the increment x = [omega (3), dt (3), dq (3)] with
+        R = exp(omega) R0, t = t0 + dt, q = q0 + dq (the Levenberg-Marquardt parameterisation), in one
+        kernel pass (numba backend).  Returns (JtJ (9, 9), Jtr (9,), cost, alpha (H, W)) as numpy."""
+        from ._numba_kernels import gauss_newton_pass
+
+        model, links, li, a_l, b_l, RA, RB, col, _ = self._posed_consts()
+        return gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, np.asarray(T0, float).reshape(4, 4),
+                                 np.asarray(q0, float).reshape(3), np.asarray(K, float).reshape(3, 3),
+                                 np.asarray(mask, float), None if tgt_rgb is None else np.asarray(tgt_rgb, float),
+                                 np.asarray(valid, float), float(w_sil), float(w_rgb), bool(want_j),
+                                 float(sigma_px), float(depth_tau))
+
     def _posed_consts(self):
         if "posed" not in self._cache:
             p = self.prims

@@ -247,7 +247,7 @@ class ToolModel:
         """Float64 numpy FK of ``links`` with the joint screws for analytic Jacobians (no autograd).
 
         ``q``: (B, 3).  Returns ``T`` (B, L, 4, 4) = T_shaft_link and ``screws``: one entry per driven
-        URDF joint, ``(canonical joint index, sign, type, link indices downstream, w (B,3), o (B,3))``
+        URDF joint, ``(canonical joint index, sign, type, downstream (bool per link), w (B,3), o (B,3))``
         with the joint axis w and a point o on it in the shaft frame, so that a point p fixed to a
         downstream link moves as dp/dq_i = sign * w x (p - o) (revolute) or sign * w (prismatic)."""
         q = np.asarray(q, dtype=np.float64)
@@ -285,6 +285,10 @@ class ToolModel:
         for li, ln in enumerate(links):
             for s in moved_by[ln]:
                 screws[s][3].append(li)
+        for s in screws:
+            down = np.zeros(len(links), bool)
+            down[s[3]] = True
+            s[3] = down
         return np.stack([T[ln] for ln in links], 1), [tuple(s) for s in screws]
 
     def fk_numpy(self, q) -> dict[str, np.ndarray]:
