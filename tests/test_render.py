@@ -255,7 +255,7 @@ def test_gauss_newton_kernel_matches_autograd_and_finite_differences(tool, w_rgb
     x = torch.zeros(9, dtype=torch.float64, requires_grad=True)
     res = resid(x)
     (0.5 * (res @ res)).backward()
-    assert cost == pytest.approx(float(res @ res), rel=1e-9)
+    assert cost == pytest.approx(float((res @ res).detach()), rel=1e-9)
     np.testing.assert_allclose(Jtr, x.grad.numpy(), rtol=1e-6, atol=1e-6 * np.abs(Jtr).max())
     assert alpha.max() > 0.9
     if not w_rgb:
