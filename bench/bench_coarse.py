@@ -27,6 +27,7 @@ def main():
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--mode", default="fast", choices=["fast", "paper"])
     ap.add_argument("--seed", type=int, default=100)
+    ap.add_argument("--verbose", action="store_true", help="one line per frame")
     a = ap.parse_args()
     torch.set_num_threads(1)
     model = load_tool(a.tool)
@@ -41,6 +42,10 @@ def main():
             res = coarse_estimate(r, model, cam, fr.mask, fr.rgb, CoarseConfig(mode=a.mode))
             rows.append(errors(model, res.T_camera_shaft, res.q, Tg, qg))
             secs.append(res.seconds)
+            if a.verbose:
+                e = rows[-1]
+                print(f"frame {len(rows) - 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in e.items())
+                      + f", loss {res.loss:.5f}, iou {res.iou:.3f}, {res.seconds:.1f} s", flush=True)
     ok = [e["tip_mm"] < 5 and e["shaft_deg"] < 5 for e in rows]
     med = {k: float(np.median([abs(e[k]) for e in rows])) for k in rows[0]}
     print(f"tool {model.name}, mode {a.mode}, {a.frames} random first frames (640x480, clean mask + RGB)")

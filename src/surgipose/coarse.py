@@ -15,7 +15,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -23,7 +23,7 @@ import torch
 from .camera import Camera
 from .crop import distal_window, make_observation, make_views
 from .geometry import rotvec_to_matrix
-from .joints import q_dvrk_to_model
+from .joints import q_dvrk_to_model, q_model_to_dvrk
 from .objective import LossWeights, hard_iou, loss_terms, total_loss
 from .refine import LMConfig, RefineConfig, refine, refine_lm
 from .render.base import RenderSettings
@@ -33,18 +33,29 @@ from .render.base import RenderSettings
 class CoarseConfig:
     mode: str = "fast"                 # fast | paper
     score_size: int = 48
+    score_rgb: bool = False            # rank hypotheses by silhouette + colour (SSIM: slow) or silhouette only
+    joint_size: int = 64               # distal crop on which the wrist / jaw grid is scored
     refine_size: int = 128
-    top_k: int = 6                     # distinct candidates refined
-    refine_iters: int = 30
-    polish_k: int = 2                  # of which the best few get a Levenberg-Marquardt polish
+    full_size: int = 96
+    top_k: int = 40                    # distinct candidates refined (Levenberg-Marquardt)
     lm_iters: int = 6
+    final_lm_iters: int = 20           # more Levenberg-Marquardt iterations for the winner
+    joint_search_k: int = 2            # best refined candidates whose wrist / jaws are searched again
+    joint_keep: int = 3                # joint configurations per candidate refined after that search
+    good_cost: float = 0.003           # a refined candidate this good ends the search early
     inclinations_deg: tuple = (15.0, 35.0, 55.0, 75.0)
     depth_factors: tuple = (0.7, 0.8, 0.9, 1.0, 1.15, 1.3)
     n_roll: int = 12
     wrist_deg: tuple = (-45.0, 0.0, 45.0)
     jaw_deg: float = 15.0
     jaw_open_deg: tuple = (10.0, 45.0, 75.0)     # jaw openings tried in the shaft-edge hypotheses
+    axis_scan_mm: tuple = (-20.0, 6.0, 2.0)      # shaft-edge hypotheses: wrist position along the axis (from, to, step)
+    axis_depth_scales: tuple = (1.0,)  # ... and the axis' depth (scale about the camera centre)
+    grid_pitch_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
+    grid_yaw_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
+    grid_jaw_deg: tuple = (0.0, 20.0, 40.0, 60.0, 80.0)
     paper_iters: int = 30
+    refine_iters: int = 30             # paper mode: Adam iterations per hypothesis
     weights: LossWeights = field(default_factory=LossWeights)
 
 
@@ -240,13 +251,16 @@ def shaft_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig)
     qs_w = [q_dvrk_to_model(np.array([wp, wy, math.radians(jw)]))
             for wp in np.radians(cfg.wrist_deg) for wy in np.radians(cfg.wrist_deg) for jw in cfg.jaw_open_deg]
     Ts, qs = [], []
-    for ds in np.arange(-0.010, 0.0041, 0.002):
+    # the axis' depth is the least well conditioned part (near-parallel edges): scaling the scene about
+    # the camera centre keeps the image line of the axis and the tip pixel, so scan that scale too
+    for sc, ds in itertools.product(cfg.axis_depth_scales,
+                                    np.arange(cfg.axis_scan_mm[0], cfg.axis_scan_mm[1] + 1e-9, cfg.axis_scan_mm[2]) * 1e-3):
         for roll in np.linspace(0, 2 * math.pi, cfg.n_roll, endpoint=False):
             R = _shaft_rotation(d, roll)
             for qw in qs_w:
                 T = np.eye(4)
                 T[:3, :3] = R
-                T[:3, 3] = origin0 + ds * d
+                T[:3, 3] = sc * (origin0 + ds * d)
                 Ts.append(T)
                 qs.append(qw)
     return np.array(Ts), np.array(qs)
@@ -286,49 +300,100 @@ def score(renderer, obs, K, T, q, weights: LossWeights, chunk: int = 512) -> tor
 
 def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np.ndarray | None = None,
                     cfg: CoarseConfig | None = None) -> CoarseResult:
+    """Pose and joints of the tool on one frame with no prior (see the module docstring)."""
     cfg = cfg or CoarseConfig()
     t0 = time.perf_counter()
     if mask.sum() < 10:
         raise ValueError("mask too small for a coarse estimate")
     dtype = torch.float32
     win = distal_window(mask)
+    Ks, views, _ = make_views(camera, mask, image, cfg.refine_size, cfg.full_size, dtype=dtype)
+    lm = LMConfig(max_iters=cfg.lm_iters)
     if cfg.mode == "paper":
         Ts, qs = paper_hypotheses(model, camera, mask, cfg)
         obs, K, _ = make_observation(camera, mask, image, win, cfg.score_size, dtype)
         rc = RefineConfig(max_iters=cfg.paper_iters, weights=cfg.weights)
         res = refine(renderer, model, K, obs, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), rc)
-        cand_T, cand_q = res.T_camera_shaft, res.q
-        scores = res.loss
-        order = torch.argsort(scores)[: cfg.top_k]
+        order = torch.argsort(res.loss)[:2].tolist()
+        cands = [(res.T_camera_shaft[i].double().numpy(), res.q[i].double().numpy()) for i in order if res.ok[i]]
+        best = _polish(renderer, model, Ks, views, cands, lm)
     else:
         Ts, qs = fast_hypotheses(model, camera, mask, cfg)
         hyp = shaft_hypotheses(model, camera, mask, cfg)
         if hyp is not None:                  # both sets: the scores decide
             Ts, qs = np.concatenate([hyp[0], Ts]), np.concatenate([hyp[1], qs])
-        obs, K, _ = make_observation(camera, mask, image, win, cfg.score_size, dtype)
-        scores = score(renderer, obs, K, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), cfg.weights)
-        order = torch.argsort(scores)[: cfg.top_k]
-        cand_T, cand_q = torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype)
-    if cfg.mode != "paper":
-        order = torch.as_tensor(_diverse(cand_T.double().numpy(), torch.argsort(scores).numpy(), cfg.top_k))
-    # refine the candidates on the whole mask (shaft axis) + the distal end (wrist, jaws), then
-    # polish the best few with Levenberg-Marquardt and keep the lowest cost
-    Ks, obs, _ = make_views(camera, mask, image, cfg.refine_size, 96, dtype=dtype)
-    rc = RefineConfig(max_iters=cfg.refine_iters, weights=cfg.weights)
-    res2 = refine(renderer, model, Ks, obs, cand_T[order], cand_q[order], rc)
-    best = None
-    for b in torch.argsort(res2.loss)[: cfg.polish_k].tolist():
-        if not res2.ok[b]:
-            continue
-        r3 = refine_lm(renderer, model, Ks, obs, res2.T_camera_shaft[b], res2.q[b], LMConfig(max_iters=cfg.lm_iters))
-        if best is None or float(r3.loss[0]) < float(best.loss[0]):
-            best = r3
+        sw = cfg.weights if cfg.score_rgb else replace(cfg.weights, rgb=0.0)
+        img_s = image if cfg.score_rgb else None
+        obs, K, _ = make_observation(camera, mask, img_s, win, cfg.score_size, dtype)
+        scores = score(renderer, obs, K, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), sw)
+        order = _diverse(Ts, torch.argsort(scores).numpy(), cfg.top_k)
+        # Levenberg-Marquardt on the distinct best, in score order, until one fits well
+        refined = []
+        for i in order:
+            b = _polish(renderer, model, Ks, views, [(Ts[i], qs[i])], lm)
+            if b is not None:
+                refined.append(b)
+                if b[2] < cfg.good_cost:
+                    break
+        if not refined:
+            raise ValueError("no valid coarse hypothesis")
+        refined.sort(key=lambda b: b[2])
+        # the wrist and jaws: a grid of joint values at each of the best shaft poses, scored on the
+        # distal crop, the best few refined (a wrong yaw or jaw opening is a local minimum of its own)
+        best = refined[0]
+        obs_j, K_j, _ = make_observation(camera, mask, img_s, win, cfg.joint_size, dtype)
+        for T, q, _, _ in refined[: cfg.joint_search_k]:
+            cand = _joint_search(renderer, model, K_j, obs_j, T, q, cfg, sw) + [_roll_flip(T, q)]
+            b = _polish(renderer, model, Ks, views, cand, lm)
+            if b is not None and b[2] < best[2]:
+                best = b
     if best is None:
         raise ValueError("no valid coarse hypothesis")
-    Tb, qb = best.T_camera_shaft[0].float(), best.q[0].float()
-    iou = hard_iou(renderer, Tb, qb, Ks[-1], obs[-1])
-    return CoarseResult(best.T_camera_shaft[0].numpy(), best.q[0].numpy(), float(best.loss[0]), iou,
-                        len(Ts), time.perf_counter() - t0, win)
+    if cfg.final_lm_iters > 0:               # the winner converges further
+        b = _polish(renderer, model, Ks, views, [best[:2]], LMConfig(max_iters=cfg.final_lm_iters))
+        if b is not None and b[2] <= best[2]:
+            best = b
+    Tb, qb, cost, iou = best
+    return CoarseResult(Tb, qb, float(cost), float(iou), len(Ts), time.perf_counter() - t0, win)
+
+
+def _polish(renderer, model, Ks, views, cands, lm: LMConfig):
+    """Levenberg-Marquardt from each (T, q); the lowest cost -> (T, q, cost, hard IoU) or None."""
+    best = None
+    for T, q in cands:
+        try:
+            r = refine_lm(renderer, model, Ks, views, torch.as_tensor(T, dtype=torch.float64),
+                          torch.as_tensor(q, dtype=torch.float64), lm)
+        except ValueError:
+            continue
+        if not r.ok[0]:
+            continue
+        c = float(r.loss[0])
+        if best is None or c < best[2]:
+            best = (r.T_camera_shaft[0].numpy(), r.q[0].numpy(), c, float(r.terms["hard_iou"][0]))
+    return best
+
+
+def _roll_flip(T, q):
+    """The near-symmetric twin of a state: rolled 180 deg about the shaft with wrist pitch and yaw
+    negated (the same silhouette but for the one-sided pin heads and the jaw order)."""
+    Tf = T.copy()
+    Tf[:3, :3] = T[:3, :3] @ rotvec_to_matrix([0.0, 0.0, math.pi])
+    p, y, j = q_model_to_dvrk(q)
+    return Tf, q_dvrk_to_model(np.array([-p, -y, j]))
+
+
+def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):
+    """Wrist pitch x yaw x jaw grid at a fixed shaft pose, scored forward-only on the distal crop;
+    -> the best ``joint_keep`` (T, q) (the current joints among the candidates)."""
+    grid = [q_dvrk_to_model(np.array([p, y, j])) for p in np.radians(cfg.grid_pitch_deg)
+            for y in np.radians(cfg.grid_yaw_deg) for j in np.radians(cfg.grid_jaw_deg)]
+    grid = np.array([g for g in grid if model.spec.limits.contains(g)] + [q])
+    Tb = np.broadcast_to(T, (len(grid), 4, 4))
+    sc = score(renderer, obs, K, torch.tensor(Tb, dtype=torch.float32), torch.tensor(grid, dtype=torch.float32),
+               weights)
+    keep = torch.argsort(sc)[: cfg.joint_keep].tolist()
+    return [(T, grid[i]) for i in keep]
 
 
 def _diverse(Ts: np.ndarray, order: np.ndarray, k: int, min_mm: float = 4.0, min_deg: float = 25.0) -> list:

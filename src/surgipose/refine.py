@@ -239,7 +239,7 @@ class LMConfig:
     jacobian: str = "analytic"        # "analytic" (renderers with a Gauss-Newton kernel) or "fd"
     steps: tuple = (5e-4, 2e-5, 4e-5, 1e-3)     # FD steps: rotation rad, lateral m, depth m, joints rad
     w_sil: float = 1.0
-    w_rgb: float = 0.3
+    w_rgb: float = 0.0
     w_parts: float = 0.5
     # sharp edges for the final fit: the soft silhouette's area grows with edge curvature x sigma^2
     # (a rounded end gains pi^2 sigma^2 / 6 px per px of radius), which the fit pays back by moving
