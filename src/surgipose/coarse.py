@@ -44,7 +44,8 @@ class CoarseConfig:
     joint_keep: int = 3                # joint configurations per candidate refined after that search
     good_cost: float = 0.003           # a refined candidate this good ends the search early
     inclinations_deg: tuple = (15.0, 35.0, 55.0, 75.0)
-    depth_factors: tuple = (0.7, 0.8, 0.9, 1.0, 1.15, 1.3)
+    depth_factors: tuple = (0.7, 0.85, 1.0, 1.15, 1.3)
+    direction_offsets_deg: tuple = (-12.0, 0.0, 12.0)   # about the mask's principal axis, in the image
     n_roll: int = 12
     wrist_deg: tuple = (-45.0, 0.0, 45.0)
     jaw_deg: float = 15.0
@@ -143,9 +144,13 @@ def fast_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
             for wp in np.radians(cfg.wrist_deg) for wy in np.radians(cfg.wrist_deg)]
     tips = model.fk_numpy(np.array(qs_w))["tooltip"][:, :3, 3]          # tool tip in the shaft frame
     Ts, qs = [], []
-    for inc, sgn, zf in itertools.product(np.radians(cfg.inclinations_deg), (1.0, -1.0), cfg.depth_factors):
-        # the width band may fall on the (narrower) wrist when little shaft is visible: scan depth
-        d = np.array([ax[0] * math.cos(inc), ax[1] * math.cos(inc), sgn * math.sin(inc)])
+    for inc, sgn, zf, rot in itertools.product(np.radians(cfg.inclinations_deg), (1.0, -1.0), cfg.depth_factors,
+                                               np.radians(cfg.direction_offsets_deg)):
+        # the width band may fall on the (narrower) wrist when little shaft is visible: scan depth;
+        # a bent wrist or open jaws pull the mask's axis off the shaft's: scan the in-plane direction
+        c_, s_ = math.cos(rot), math.sin(rot)
+        axr = np.array([c_ * ax[0] - s_ * ax[1], s_ * ax[0] + c_ * ax[1]])
+        d = np.array([axr[0] * math.cos(inc), axr[1] * math.cos(inc), sgn * math.sin(inc)])
         zb = z_band * zf
         L3 = L_px * zb / f / max(math.cos(inc), 0.2)                # band -> tip along the shaft (m)
         z_tip = max(zb + d[2] * L3, 0.01)
