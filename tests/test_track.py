@@ -101,3 +101,65 @@ def test_overlay_video_and_trajectory_plot(tmp_path, builtin_tool, video):
     assert green(f0) > 50 and green(f2) < green(f0) / 5
     png = write_trajectory_plot(est, tmp_path / "trajectory.png")
     assert png.stat().st_size > 10_000 and not (tmp_path / "trajectory.partial.png").exists()
+
+
+def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_tool, video, capsys):
+    """The tool out of view (no masks) for one second, a wrong mask, then a truncated video: no crash,
+    honest statuses, tracking resumes after the gap, and what was written is kept."""
+    import cv2
+
+    from surgipose.cli import main
+    from surgipose.table import read_csv
+
+    cam, paths = video
+    masks = tmp_path / "masks"
+    shutil.copytree(paths["masks"], masks)
+    files = {int(p.stem.split("_")[-1]): p for p in masks.iterdir()}
+    for i in range(10, 40):                      # 30 frames = 1 s without the tool
+        files[i].unlink()
+    blob = np.zeros((cam.height, cam.width), np.uint8)
+    cv2.circle(blob, (40, 40), 25, 255, -1)      # frame 5: a mask of something else
+    cv2.imwrite(str(files[5]), blob)
+    rc = main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(masks),
+               "--out", str(tmp_path / "o"), "--no-overlay"])
+    assert rc == 0
+    est = read_csv(tmp_path / "o" / "kinematics.csv")
+    st = list(est.extras["status"])
+    assert len(st) == 60
+    assert all(s == "no_mask" for s in st[10:40]) and np.isnan(est.T_camera_tooltip[10:40]).all()
+    assert st[5] == "lost"          # a disc is not the tool (the fit cost says so, though an end-on tool is round)
+    assert st[40] in ("reinitialised", "tracked")
+    gt = read_csv(paths["gt"])
+    tip = np.linalg.norm(est.T_camera_tooltip[41:, :3, 3] - gt.T_camera_tooltip[41:, :3, 3], axis=1) * 1e3
+    assert np.median(tip) < 3.0, (tip, list(est.extras["loss"][40:]), st[40:])   # tracking resumed after the gap
+    import json
+
+    summ = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summ["status_counts"]["no_mask"] == 30 and set(summ["seconds_per_stage"]) >= {"decode", "optimise"}
+
+    # a truncated video (index at the front, data cut): the frames read are tracked and kept
+    import av
+
+    from surgipose.videoread import iter_frames
+
+    cut = tmp_path / "cut.mp4"
+    with av.open(str(cut), "w", options={"movflags": "faststart"}) as out:
+        s = out.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = cam.width, cam.height, "yuv420p"
+        for _, f, _ in iter_frames(paths["video"], 0, 20):
+            for pk in s.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                out.mux(pk)
+        for pk in s.encode():
+            out.mux(pk)
+    data = cut.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    capsys.readouterr()
+    rc = main(["track", str(cut), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
+               "--out", str(tmp_path / "o2"), "--no-overlay"])
+    out_txt = capsys.readouterr().out
+    assert rc in (0, 2)
+    if rc == 0:
+        k = read_csv(tmp_path / "o2" / "kinematics.csv")
+        assert 0 < len(k) < 20 and "truncated" in out_txt
+        assert all(x in ("tracked", "reinitialised") for x in k.extras["status"])
+        assert np.isfinite(k.T_camera_tooltip).all()

@@ -24,7 +24,7 @@ from .camera import Camera
 from .crop import distal_window, make_observation, make_views
 from .geometry import rotvec_to_matrix
 from .joints import q_dvrk_to_model, q_model_to_dvrk
-from .objective import LossWeights, hard_iou, loss_terms, total_loss
+from .objective import LossWeights, loss_terms, total_loss
 from .refine import LMConfig, RefineConfig, refine, refine_lm
 from .render.base import RenderSettings
 
@@ -56,7 +56,6 @@ class CoarseConfig:
     grid_yaw_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_jaw_deg: tuple = (0.0, 20.0, 40.0, 60.0, 80.0)
     paper_iters: int = 30
-    refine_iters: int = 30             # paper mode: Adam iterations per hypothesis
     weights: LossWeights = field(default_factory=LossWeights)
 
 

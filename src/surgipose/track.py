@@ -28,9 +28,10 @@ class TrackConfig:
     crop_size: int = 128               # distal crop (wrist, jaws)
     full_size: int = 64                # whole-mask crop (shaft axis)
     min_iou: float = 0.8               # hard IoU in the distal crop; below: re-initialise (coarse)
-    max_cost: float = 0.004            # fit cost above which the frame is suspect (a wrong basin fits the
+    max_cost: float = 0.003            # fit cost above which the frame is suspect (a wrong basin fits the
                                        # silhouette but not the details): the coarse estimator is tried
     recheck_every: int = 15            # ... at most this often, and its answer kept only if it fits better
+    lost_factor: float = 4.0           # a cost above lost_factor x max_cost is re-checked on every frame
     min_mask_px: int = 30
     use_rgb: bool = True
     prior_weight: float = 0.0
@@ -61,14 +62,24 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     writer = TableWriter(out_csv, QUALITY_COLS, append=resume)
     stats = {s: 0 for s in STATUSES}
     times, iters = [], []
+    stage = {k: 0.0 for k in ("decode", "mask", "crop", "optimise", "coarse", "write")}
     vel = None
+    prev_ok = None       # frame index of ``prev``
     last_coarse = -10**9
+    it = iter(frames)
     try:
-        for idx, rgb, t_s in frames:
+        while True:
+            td = time.perf_counter()
+            try:
+                idx, rgb, t_s = next(it)
+            except StopIteration:
+                break
+            stage["decode"] += time.perf_counter() - td
             if idx in done:
                 continue
             t0 = time.perf_counter()
             m = masks(idx)
+            stage["mask"] += time.perf_counter() - t0
             row = {"frame": idx, "time_s": t_s}
             if m is None or m.sum() < cfg.min_mask_px:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
@@ -76,13 +87,15 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             else:
                 allow = idx - last_coarse >= cfg.recheck_every
                 status, T, q, loss, iou, nit, ran = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None,
-                                                         prev, vel, cfg, allow)
+                                                         prev, vel, cfg, allow, stage)
                 if ran:
                     last_coarse = idx
-                if T is not None and prev is not None:
-                    vel = (T, prev[0])
+                # constant velocity only between consecutive tracked frames (never across a gap or a
+                # re-initialisation, where the difference is a jump, not motion)
+                vel = (T, prev[0]) if (status == "tracked" and prev is not None and prev_ok == idx - 1) else None
                 if T is not None and status != "lost":
                     prev = (T, q)
+                    prev_ok = idx
             if T is None or status == "lost":
                 row.update({c: np.nan for c in ("tx", "ty", "tz", "qx", "qy", "qz", "qw", "wrist_pitch", "wrist_yaw",
                                                 "jaw", "jaw_1", "jaw_2")})
@@ -90,7 +103,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 row.update(KinematicsTable.from_states(model, [idx], [t_s], T[None], q[None]).row(0))
             ms = 1e3 * (time.perf_counter() - t0)
             row.update(status=status, loss=loss, iou=iou, iterations=nit, ms=ms)
+            tw = time.perf_counter()
             writer.write_row(row)
+            stage["write"] += time.perf_counter() - tw
             stats[status] += 1
             times.append(ms)
             iters.append(nit)
@@ -98,20 +113,29 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 progress.update(1)
     finally:
         writer.close()
-    return {"frames": int(sum(stats.values())), "status_counts": stats,
+    n = int(sum(stats.values()))
+    return {"frames": n, "status_counts": stats,
             "ms_per_frame_median": float(np.median(times)) if times else None,
-            "iterations_per_frame_mean": float(np.mean(iters)) if iters else None}
+            "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
+            "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
+            "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
 
 
-def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True):
-    """-> (status, T, q, loss, iou, iterations, coarse_ran)."""
+def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
+         stage: dict | None = None):
+    """-> (status, T, q, loss, iou, iterations, coarse_ran); adds seconds per stage to ``stage``."""
+    stage = stage if stage is not None else {}
+    add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     tracked = None
     if prev is not None:
         T_pred = prev[0].copy()
         if vel is not None:      # constant-velocity prediction of the translation
             T_pred[:3, 3] = vel[0][:3, 3] + (vel[0][:3, 3] - vel[1][:3, 3])
         try:
+            tc = time.perf_counter()
             Ks, obs, _ = make_views(camera, mask, rgb, cfg.crop_size, cfg.full_size)
+            add("crop", tc)
+            to = time.perf_counter()
             if cfg.method == "lm":
                 res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(prev[1]), cfg.lm)
             else:
@@ -121,18 +145,27 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 iou = float(res.terms["hard_iou"][0])
             else:
                 iou = hard_iou(renderer, res.T_camera_shaft[0].float(), res.q[0].float(), Ks[-1], obs[-1])
+            add("optimise", to)
             if res.ok[0] and iou >= cfg.min_iou:
                 tracked = ("tracked", res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(),
                            float(res.loss[0]), iou, int(res.iterations[0]))
-                if cfg.method != "lm" or tracked[3] <= cfg.max_cost or not allow_recheck:
+                # a suspect fit is re-checked with the coarse estimator at most every recheck_every
+                # frames; a far worse one (lost_factor x max_cost) always is
+                if (cfg.method != "lm" or tracked[3] <= cfg.max_cost
+                        or (not allow_recheck and tracked[3] <= cfg.lost_factor * cfg.max_cost)):
                     return (*tracked, False)
         except (RefineError, ValueError):
             pass
+    tk = time.perf_counter()
     try:
         c = coarse_estimate(renderer, model, camera, mask, rgb, cfg.coarse)
     except (RefineError, ValueError):
         return (*tracked, True) if tracked is not None else ("lost", None, None, np.nan, np.nan, 0, True)
+    finally:
+        add("coarse", tk)
     if tracked is not None and not c.loss < 0.8 * tracked[3]:
         return (*tracked, True)          # the suspect track still explains the frame best
-    status = "reinitialised" if c.iou >= cfg.min_iou else "lost"   # c.iou: hard IoU in the distal crop
-    return status, c.T_camera_shaft, c.q, c.loss, c.iou, cfg.coarse.refine_iters, True
+    # c.iou: hard IoU in the distal crop; a fit far worse than a track's is no re-initialisation
+    ok = c.iou >= cfg.min_iou and not c.loss > cfg.lost_factor * cfg.max_cost
+    status = "reinitialised" if ok else "lost"
+    return status, c.T_camera_shaft, c.q, c.loss, c.iou, cfg.coarse.lm_iters, True

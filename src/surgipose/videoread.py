@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import av
 import numpy as np
 
 from .errors import SurgiposeError
@@ -13,6 +15,10 @@ from .errors import SurgiposeError
 
 class VideoError(SurgiposeError):
     pass
+
+
+class VideoWarning(UserWarning):
+    """A video that could be read only in part (truncated or damaged)."""
 
 
 @dataclass
@@ -56,10 +62,17 @@ def iter_frames(path: str | os.PathLike, start: int = 0, stop: int | None = None
     c = _open(path)
     try:
         s = c.streams.video[0]
-        s.thread_type = "AUTO"
+        # no frame threading: it holds frames back, and a damaged file would then lose them
         tb = float(s.time_base) if s.time_base else 0.0
         fps = float(s.average_rate or 0) or 30.0
-        for i, fr in enumerate(c.decode(s)):
+        dec = _decode_tolerant(c, s, path)
+        i = -1
+        while True:
+            try:
+                fr = next(dec)
+            except StopIteration:
+                break
+            i += 1
             if stop is not None and i >= stop:
                 break
             if i < start:
@@ -76,3 +89,26 @@ def count_frames(path: str | os.PathLike) -> int:
     if info.n_frames > 0:
         return info.n_frames
     return sum(1 for _ in iter_frames(path))
+
+
+def _decode_tolerant(c, s, path):
+    """Decode packet by packet: a damaged packet (or a file cut short) is skipped with a warning and
+    the frames around it are kept; the decoder is flushed at the end."""
+    bad = 0
+    try:
+        for pkt in c.demux(s):
+            try:
+                yield from s.codec_context.decode(pkt if pkt.size else None)
+            except av.error.FFmpegError:
+                bad += 1
+    except av.error.FFmpegError:
+        bad += 1
+    try:
+        yield from s.codec_context.decode(None)
+    except av.error.EOFError:
+        pass                 # already flushed by the demuxer's empty packet
+    except av.error.FFmpegError:
+        bad += 1
+    if bad:
+        warnings.warn(f"{path}: {bad} damaged or missing packet(s) skipped: the video is truncated or damaged",
+                      VideoWarning, stacklevel=3)

@@ -44,6 +44,7 @@ def run_track(args):
 
     from ..camera_io import load_camera
     from ..masks import MaskSource
+    from ..table import read_csv
     from ..track import track_frames
     from ..videoread import iter_frames, probe
 
@@ -67,9 +68,14 @@ def run_track(args):
     bar.close()
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
                    seconds_tracking=time.perf_counter() - t0)
+    expected = min(n, args.max_frames) if n and args.max_frames else n
+    done = len(read_csv(out / "kinematics.csv")) if (out / "kinematics.csv").is_file() else 0
+    if expected and done < expected:
+        print(f"warning: {args.video}: the video ended after {done} of {expected} frames (truncated?); "
+              f"the frames read are in {out / 'kinematics.csv'}")
+        summary["truncated"] = True
     summary["fps"] = summary["frames"] / summary["seconds_tracking"] if summary["seconds_tracking"] > 0 else None
     from ..overlay import write_overlay, write_trajectory_plot
-    from ..table import read_csv
 
     table = read_csv(out / "kinematics.csv")
     write_trajectory_plot(table, out / "trajectory.png")
