@@ -104,10 +104,12 @@ def run(model, renderer, camera, trials, cfg, condition, seed=0, size=128, use_p
             Ks, obs, _ = make_views(camera, mask, fr.rgb, size, 96, parts)
             T0, q0 = perturb(Tg, qg, rng)
             t = time.perf_counter()
-            res = refine(renderer, model, Ks, obs, torch.tensor(T0, dtype=torch.float32)[None],
-                         torch.tensor(q0, dtype=torch.float32)[None], cfg)
-            if lm is not None:      # production path: Adam from the rough start, then LM polish
-                res = refine_lm(renderer, model, Ks, obs, res.T_camera_shaft[0], res.q[0], lm)
+            if cfg.max_iters > 0:
+                res = refine(renderer, model, Ks, obs, torch.tensor(T0, dtype=torch.float32)[None],
+                             torch.tensor(q0, dtype=torch.float32)[None], cfg)
+                T0, q0 = res.T_camera_shaft[0], res.q[0]
+            if lm is not None:      # Levenberg-Marquardt (after Adam, or alone with --iters 0)
+                res = refine_lm(renderer, model, Ks, obs, torch.as_tensor(T0), torch.as_tensor(q0), lm)
             ms.append(1e3 * (time.perf_counter() - t))
             rows.append(errors(model, res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(), Tg, qg))
     keys = rows[0].keys()
@@ -121,10 +123,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--tool", default="builtin")
     ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument("--iters", type=int, default=30, help="Adam iterations (0: Levenberg-Marquardt alone)")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--conditions", default="clean,noisy_mask,render_diff")
     ap.add_argument("--lm-iters", type=int, default=8, help="Levenberg-Marquardt polish iterations (0: Adam only)")
+    ap.add_argument("--no-parts", action="store_true", help="do not use the per-part masks")
     a = ap.parse_args()
     torch.set_num_threads(1)
     model = load_tool(a.tool)
@@ -139,7 +142,7 @@ def main():
            "ms_total", "n"]
     print(" ".join(f"{h:>11}" for h in hdr))
     for cond in a.conditions.split(","):
-        m = run(model, renderer, cam, a.trials, cfg, cond, size=a.size, lm=lm)
+        m = run(model, renderer, cam, a.trials, cfg, cond, size=a.size, lm=lm, use_parts=not a.no_parts)
         print(" ".join([f"{cond:>11}"] + [f"{m[h]:>11.2f}" if h != "n" else f"{m[h]:>11d}" for h in hdr[1:]]))
         sys.stdout.flush()
 

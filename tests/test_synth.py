@@ -165,8 +165,11 @@ def test_urdf_mesh_mask_matches_project(cam):
     """Exact dvrk_model meshes, including an open (clipped) shaft tube seen from inside."""
     from surgipose.synth import SynthScene
     from surgipose.tool import load_urdf
+    from surgipose.tool.presets import lnd_2026
 
-    model = load_urdf(need_shared(LND_2026))
+    spec = lnd_2026()
+    spec.shaft_length = None        # the meshes as shipped (the clipped shaft tube, no extension)
+    model = load_urdf(need_shared(LND_2026), spec=spec)
     with SynthScene(model, cam) as sc:
         for T, q in POSES:
             fr = sc.render(T, q)

@@ -77,14 +77,25 @@ def _random_dvrk(n):
     return np.stack([RNG.uniform(-lim, lim, n), RNG.uniform(-lim, lim, n), RNG.uniform(-0.349066, lim, n)], 1)
 
 
+def _as_shipped(path, preset):
+    """The URDF's meshes as shipped (no shaft extension): these tests check the loader."""
+    spec = preset()
+    spec.shaft_length = None
+    return load_urdf(path, spec=spec)
+
+
 @pytest.fixture(scope="module")
 def lnd2026():
-    return load_urdf(need_shared(LND_2026))
+    from surgipose.tool.presets import lnd_2026
+
+    return _as_shipped(need_shared(LND_2026), lnd_2026)
 
 
 @pytest.fixture(scope="module")
 def lnd2024():
-    return load_urdf(need_shared(LND_2024))
+    from surgipose.tool.presets import lnd_2024
+
+    return _as_shipped(need_shared(LND_2024), lnd_2024)
 
 
 def _models(request, names):
@@ -535,3 +546,21 @@ def test_cli_entry_point_exit_status(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "x.urdf" in r.stderr
+
+
+def test_clipped_shaft_is_extended_to_the_spec_length():
+    """dvrk_model ships a 40 mm shaft piece: the preset extends it (cylinder of the shaft radius) to
+    0.30 m behind the pitch axis; with shaft_length None the mesh is as shipped."""
+    from surgipose.tool import load_urdf
+    from surgipose.tool.presets import lnd_2026
+
+    path = need_shared(LND_2026)
+    m = load_urdf(path)
+    z = m.link_mesh("shaft_link").bounds[:, 2]
+    assert z[0] == pytest.approx(-0.30, abs=1e-4)
+    r = np.linalg.norm(m.link_mesh("shaft_link").vertices[:, :2], axis=1)
+    assert r.max() < m.shaft_radius * 1.01 + 1e-4
+    spec = lnd_2026()
+    spec.shaft_length = None
+    z0 = load_urdf(path, spec=spec).link_mesh("shaft_link").bounds[:, 2]
+    assert -0.05 < z0[0] < -0.03

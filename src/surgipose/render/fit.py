@@ -252,7 +252,7 @@ def get_primitives(model: ToolModel, use_cache: bool = True, refine: bool = True
     if getattr(model, "primitives", None) is not None:
         return model.primitives
     key = _model_hash(model, 6)
-    name = f"prims_{model.name}_{key}.json"
+    name = f"prims_{model.name}_{key}_v2.json"
     shipped = Path(__file__).resolve().parents[1] / "data" / name      # fits shipped with the package
     path = shipped if shipped.is_file() else cache_dir() / name
     if use_cache and path.is_file():
@@ -264,8 +264,34 @@ def get_primitives(model: ToolModel, use_cache: bool = True, refine: bool = True
     info = {}
     if refine:
         prims, info = refine_primitives(model, prims, verbose=verbose)
+    prims = snap_shaft(model, prims)
     if use_cache:
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"prims": prims.to_dict(), "fit": info}))
         os.replace(tmp, path)
     return prims
+
+
+def snap_shaft(model: ToolModel, prims: PrimitiveSet, behind: float = 2e-3) -> PrimitiveSet:
+    """Shaft-part cones that lie wholly behind the wrist (z < -behind in the shaft frame) are put on
+    the shaft axis with the shaft's radius: the shaft frame's z axis *is* the shaft axis, and a fit by
+    silhouettes leaves them slightly tilted (a few tenths of a millimetre over the shaft's length,
+    which is a degree of shaft direction in the estimate)."""
+    T0 = model.fk_numpy(np.zeros(3))
+    p = PrimitiveSet(list(prims.links), prims.a.copy(), prims.b.copy(), prims.ra.copy(), prims.rb.copy(),
+                     prims.part.copy(), prims.color.copy())
+    r = model.shaft_radius
+    for i, ln in enumerate(p.links):
+        if PARTS[p.part[i]] != "shaft":
+            continue
+        T = T0[ln]
+        a = T[:3, :3] @ p.a[i] + T[:3, 3]
+        b = T[:3, :3] @ p.b[i] + T[:3, 3]
+        if max(a[2], b[2]) < -behind:
+            a[:2] = 0.0
+            b[:2] = 0.0
+            Ti = np.linalg.inv(T)
+            p.a[i] = Ti[:3, :3] @ a + Ti[:3, 3]
+            p.b[i] = Ti[:3, :3] @ b + Ti[:3, 3]
+            p.ra[i] = p.rb[i] = r
+    return p

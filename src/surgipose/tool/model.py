@@ -79,6 +79,10 @@ class ToolSpec:
     T_yaw_tooltip: np.ndarray = field(default_factory=lambda: np.eye(4))
     limits: JointLimits = field(default_factory=JointLimits)
     shaft_radius: float | None = None              # metres; measured from the mesh when None
+    # metres of shaft behind the wrist-pitch axis; when the URDF's shaft mesh is shorter (dvrk_model
+    # ships a clipped 40 mm piece) a cylinder of the shaft's radius extends it, so that the model
+    # reaches the image border as the real instrument does.  None: as modelled.
+    shaft_length: float | None = None
 
 
 class ToolModel:
@@ -123,6 +127,29 @@ class ToolModel:
         self._urdf_to_canon = {m.urdf_joint: (JOINT_NAMES.index(c), m) for c, m in spec.joint_map.items()}
         self._cache: dict = {}
         self.primitives = None   # optional exact round-cone description (render.primitives.PrimitiveSet)
+        if spec.shaft_length is not None and self.geometry_links:
+            self._extend_shaft(float(spec.shaft_length))
+
+    def _extend_shaft(self, length: float):
+        """Add a cylinder visual (shaft radius) from z = -length to the proximal end of the shaft mesh."""
+        T0 = self.fk_numpy(np.zeros(3))
+        shaft_links = [ln for ln in self.geometry_links if self.link_parts[ln] == "shaft"]
+        if not shaft_links:
+            return
+        zmin, host = np.inf, None
+        for ln in shaft_links:
+            z = trimesh.transform_points(self.link_mesh(ln).vertices, T0[ln])[:, 2].min()
+            if z < zmin:
+                zmin, host = z, ln
+        if zmin <= -length + 1e-3:
+            return
+        radius = self.shaft_radius
+        top = zmin + 0.5e-3                                  # overlap the mesh by half a millimetre
+        cyl = _tube(radius, -length, top)
+        cyl.apply_transform(np_invert(T0[host]))            # shaft frame -> host link frame
+        rgba = self.links[host].visuals[0].rgba if self.links[host].visuals else (0.7, 0.7, 0.7, 1.0)
+        self.links[host].visuals.append(Visual(cyl, rgba))
+        self._cache = {k: v for k, v in self._cache.items() if not (isinstance(k, tuple) and k[0] == "mesh")}
 
     # ------------------------------------------------------------------ structure
     @cached_property
@@ -371,3 +398,21 @@ def _rodrigues_np(v: np.ndarray) -> np.ndarray:
     s = np.where(small, 1.0, np.sin(ths) / ths)
     c = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
     return np.eye(3) + s * Kx + c * (Kx @ Kx)
+
+
+def _tube(radius: float, z0: float, z1: float, sections: int = 32, ring_step: float = 0.01) -> trimesh.Trimesh:
+    """Closed cylinder about z from z0 to z1 with a ring every ``ring_step`` (short faces, so that
+    clipping at the camera plane drops little of it)."""
+    zs = np.linspace(z0, z1, max(2, int(np.ceil((z1 - z0) / ring_step)) + 1))
+    th = np.linspace(0.0, 2 * np.pi, sections, endpoint=False)
+    ring = np.stack([radius * np.cos(th), radius * np.sin(th)], 1)
+    V = np.concatenate([np.c_[ring, np.full(sections, z)] for z in zs] + [[[0.0, 0.0, z0], [0.0, 0.0, z1]]])
+    F = []
+    n, c0, c1 = len(zs), len(zs) * sections, len(zs) * sections + 1
+    for k in range(n - 1):
+        for j in range(sections):
+            a, b = k * sections + j, k * sections + (j + 1) % sections
+            F += [[a, b, a + sections], [b, b + sections, a + sections]]
+    for j in range(sections):
+        F += [[c0, (j + 1) % sections, j], [c1, (n - 1) * sections + j, (n - 1) * sections + (j + 1) % sections]]
+    return trimesh.Trimesh(V, np.array(F), process=False)

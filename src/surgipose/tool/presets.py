@@ -17,11 +17,12 @@ from .model import JointMapping, ToolSpec
 R_TOOLTIP = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
 YAW_TO_TIP = 0.0102      # m, dVRK LND tool-tip distance from the yaw axis
 PITCH_TO_YAW = 0.0091    # m, dVRK DH
+SHAFT_LENGTH = 0.30      # m of shaft modelled behind the pitch axis (the dvrk_model files clip it to ~40 mm)
 
 
 def lnd_2026() -> ToolSpec:
     """jhu-dvrk/dvrk_model main 2026 (roll 4670, wrist 0091, tip 006): DH-exact frames."""
-    return ToolSpec(T_yaw_tooltip=np_transform(R_TOOLTIP, [0.0, YAW_TO_TIP, 0.0]))
+    return ToolSpec(T_yaw_tooltip=np_transform(R_TOOLTIP, [0.0, YAW_TO_TIP, 0.0]), shaft_length=SHAFT_LENGTH)
 
 
 def lnd_2024() -> ToolSpec:
@@ -32,6 +33,7 @@ def lnd_2024() -> ToolSpec:
                    "jaw_1": JointMapping("jaw_1"), "jaw_2": JointMapping("jaw_2")},
         T_root_shaft=np_transform(np.eye(3), [0.0, 0.0, 0.009]),
         T_yaw_tooltip=np_transform(rpy_to_matrix([0.0, 0.0, math.pi]), [0.0, 0.0, YAW_TO_TIP]),
+        shaft_length=SHAFT_LENGTH,
     )
 
 

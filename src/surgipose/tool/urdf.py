@@ -168,7 +168,7 @@ def default_spec(joints: list[Joint], path) -> ToolSpec:
 
 def load_spec(path: str | os.PathLike) -> ToolSpec:
     """Read a tool spec YAML: joint_map {wrist_pitch: {urdf_joint, sign, offset}, ...},
-    T_root_shaft (4x4), T_yaw_tooltip (4x4, tip in the jaw_1 joint frame at jaw_1 = jaw_2), limits, shaft_radius."""
+    T_root_shaft (4x4), T_yaw_tooltip (4x4, tip in the jaw_1 joint frame at jaw_1 = jaw_2), limits, shaft_radius, shaft_length."""
     path = Path(path)
     try:
         d = yaml.safe_load(path.read_text()) or {}
@@ -188,6 +188,8 @@ def load_spec(path: str | os.PathLike) -> ToolSpec:
             spec.limits = JointLimits(**{k: tuple(v) for k, v in d["limits"].items()})
         if "shaft_radius" in d:
             spec.shaft_radius = float(d["shaft_radius"])
+        if "shaft_length" in d:
+            spec.shaft_length = None if d["shaft_length"] is None else float(d["shaft_length"])
     except (TypeError, ValueError, AttributeError) as e:
         raise ToolModelError(f"{path}: bad tool spec ({e})") from None
     return spec
