@@ -378,6 +378,18 @@ def _polish(renderer, model, Ks, views, cands, lm: LMConfig):
     return best
 
 
+def joint_recheck(renderer, model, camera: Camera, mask: np.ndarray, Ks, views, T, q, cfg: CoarseConfig | None = None):
+    """The wrist / jaw search of the coarse estimator (plus the 180-degree roll twin) at a known shaft
+    pose: -> the best refined (T, q, cost, hard IoU) or None.  The tracker runs it now and then, so
+    that a jaw configuration chosen in an ambiguous view is corrected once the view tells."""
+    cfg = cfg or CoarseConfig()
+    obs_j, K_j, _ = make_observation(camera, mask, None, distal_window(mask), cfg.joint_size, torch.float32)
+    cand = _joint_search(renderer, model, K_j, obs_j, np.asarray(T, float), np.asarray(q, float), cfg,
+                         replace(cfg.weights, rgb=0.0))
+    return _polish(renderer, model, Ks, views, cand + [_roll_flip(np.asarray(T, float), np.asarray(q, float))],
+                   LMConfig(max_iters=cfg.lm_iters))
+
+
 def _roll_flip(T, q):
     """The near-symmetric twin of a state: rolled 180 deg about the shaft with wrist pitch and yaw
     negated (the same silhouette but for the one-sided pin heads and the jaw order)."""

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .coarse import CoarseConfig, coarse_estimate
+from .coarse import CoarseConfig, coarse_estimate, joint_recheck
 from .crop import make_views
 from .objective import hard_iou
 from .refine import LMConfig, RefineConfig, RefineError, refine, refine_lm
@@ -32,6 +32,8 @@ class TrackConfig:
                                        # silhouette but not the details): the coarse estimator is tried
     recheck_every: int = 15            # ... at most this often, and its answer kept only if it fits better
     lost_factor: float = 4.0           # a cost above lost_factor x max_cost is re-checked on every frame
+    joint_recheck_every: int = 5       # frames between wrist / jaw searches at the tracked pose (0: never)
+    joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
     min_mask_px: int = 30
     use_rgb: bool = True
     prior_weight: float = 0.0
@@ -62,10 +64,10 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     writer = TableWriter(out_csv, QUALITY_COLS, append=resume)
     stats = {s: 0 for s in STATUSES}
     times, iters = [], []
-    stage = {k: 0.0 for k in ("decode", "mask", "crop", "optimise", "coarse", "write")}
+    stage = {k: 0.0 for k in ("decode", "mask", "crop", "optimise", "joint_check", "coarse", "write")}
     vel = None
     prev_ok = None       # frame index of ``prev``
-    last_coarse = -10**9
+    last_coarse = last_joint = -10**9
     it = iter(frames)
     try:
         while True:
@@ -86,8 +88,11 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 vel = None
             else:
                 allow = idx - last_coarse >= cfg.recheck_every
+                jc = cfg.joint_recheck_every > 0 and idx - last_joint >= cfg.joint_recheck_every
                 status, T, q, loss, iou, nit, ran = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None,
-                                                         prev, vel, cfg, allow, stage)
+                                                         prev, vel, cfg, allow, stage, jc)
+                if jc or ran:
+                    last_joint = idx
                 if ran:
                     last_coarse = idx
                 # constant velocity only between consecutive tracked frames (never across a gap or a
@@ -122,7 +127,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
-         stage: dict | None = None):
+         stage: dict | None = None, joint_check: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran); adds seconds per stage to ``stage``."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
@@ -149,6 +154,12 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             if res.ok[0] and iou >= cfg.min_iou:
                 tracked = ("tracked", res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(),
                            float(res.loss[0]), iou, int(res.iterations[0]))
+                if joint_check and cfg.method == "lm":
+                    tj = time.perf_counter()
+                    b = joint_recheck(renderer, model, camera, mask, Ks, obs, tracked[1], tracked[2], cfg.coarse)
+                    add("joint_check", tj)
+                    if b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou:
+                        tracked = ("tracked", b[0], b[1], b[2], b[3], tracked[5])
                 # a suspect fit is re-checked with the coarse estimator at most every recheck_every
                 # frames; a far worse one (lost_factor x max_cost) always is
                 if (cfg.method != "lm" or tracked[3] <= cfg.max_cost
