@@ -71,4 +71,4 @@ def test_coarse_basin_rate(setup):
         res = coarse_estimate(r, model, cam, fr.mask, fr.rgb, CoarseConfig())
         e = errors(model, res.T_camera_shaft, res.q, Tg, qg)
         ok += e["tip_mm"] < 5 and e["shaft_deg"] < 5
-    assert ok >= 0.6 * len(frames), ok
+    assert ok >= 0.75 * len(frames), ok          # measured: 18/20 and 32/40 on the bench (seeds 100, 7)

@@ -5,10 +5,12 @@ Two strategies behind one function, :func:`coarse_estimate`:
 * ``"paper"`` -- the seed's search: centre of the mask, a 3 x 3 grid of positions parallel to the
   image plane around it, 36 rotations about the camera z axis in [0, 2 pi); every hypothesis is
   refined (batched) and the lowest pixel-averaged loss wins.
-* ``"fast"`` (default) -- mask geometry first: depth from the shaft's known diameter and the
-  mask's width, in-plane direction from the mask's principal axis pointing to the distal end,
-  then hypotheses over shaft inclination x roll about the shaft x wrist pitch/yaw; all are scored
-  forward-only and only the best few are refined.
+* ``"fast"`` (default) -- mask geometry first: the 3-D shaft axis from the shaft's two silhouette
+  edges, and (always) depth from the shaft's known diameter and the mask's width with the in-plane
+  direction from the mask's principal axis (+-12 deg), then hypotheses over shaft inclination x roll
+  x wrist pitch/yaw x jaw; all are scored forward-only (silhouette) and Levenberg-Marquardt refines
+  the distinct best until one fits well; a wrist/jaw grid and the 180-degree roll twin are tried at
+  the best poses, and the winner gets a final polish.
 """
 from __future__ import annotations
 

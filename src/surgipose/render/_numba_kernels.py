@@ -1,7 +1,10 @@
 """Numba CPU kernels for the round-cone renderer: forward and hand-written backward.
 
-Same model as :func:`surgipose.render.primitives.render_torch` (module docstring there); pixels
-outside a primitive's image bounding box (+10 sigma) skip it.  Parallel over (batch, row).
+Same model as :func:`surgipose.render.primitives.render_torch` (module docstring there).  Each row
+visits only the pixels inside the primitives' image footprints (a 2-D stadium around each projected
+segment, +10 sigma), and a primitive whose edge is more than CUT sigma away is dropped at that pixel.
+Kernels: forward (all outputs, or silhouette only), hand-written backward, and a Gauss-Newton pass
+that accumulates J^T J, J^T r and the cost of the pixel residuals.  Parallel over (batch, row).
 Compiled on first use and cached on disk (numba ``cache=True``).
 """
 from __future__ import annotations
@@ -196,7 +199,7 @@ def _visibility(al, z, act, na, zref, tau, E, clampd):
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
-def _forward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau, alpha_o, parts_o, rgb_o, depth_o,
+def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o, parts_o, rgb_o, depth_o,
              want_parts, want_rgb, want_depth):
     nB, P = A.shape[0], A.shape[1]
     for job in nb.prange(nB * H):
@@ -212,7 +215,7 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau, alpha_
         f = F[bi]
         lo = np.zeros(P, dtype=np.int64)
         hi = np.zeros(P, dtype=np.int64)
-        xmin, xmax = _row_spans(bbox, bi, y, W, lo, hi)
+        xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
             na = _active(lo, hi, x, act)
             if na == 0:
@@ -248,7 +251,7 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau, alpha_
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
-def _backward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau,
+def _backward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau,
               gAl, gPa, gRgb, gDe, gA_o, gB_o, gRa_o, gRb_o):
     nB, P = A.shape[0], A.shape[1]
     for job in nb.prange(nB * H):
@@ -265,7 +268,7 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, bbox, H, W, sigma, tau,
         Ppart = np.zeros(N_PARTS)
         lo = np.zeros(P, dtype=np.int64)
         hi = np.zeros(P, dtype=np.int64)
-        xmin, xmax = _row_spans(bbox, bi, y, W, lo, hi)
+        xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
             na = _active(lo, hi, x, act)
             if na == 0:
@@ -394,7 +397,7 @@ def _geom_grad(g_t, g_dist2, g_r, st, i, A, Bv, RA, RB, bi, dx, dy, dz):
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
-def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, bbox, H, W, sigma, tau, M, mask, tgt, valid, w_sil, w_rgb,
+def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, tgt, valid, w_sil, w_rgb,
                   want_j, alpha_o, JtJ_o, Jtr_o, cost_o):
     """Gauss-Newton normal equations of the pixel residuals in one pass, without materialising J.
 
@@ -424,7 +427,7 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, bbox, H, W, sigma, tau, M, mask
         jtj = np.zeros((9, 9))
         jtr = np.zeros(9)
         cost = 0.0
-        xmin, xmax = _row_spans(bbox, bi, y, W, lo, hi)
+        xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(W):
             v = valid[y, x]
             if v == 0.0:
@@ -542,26 +545,26 @@ def _run_forward(A, Bv, RA, RB, Kn, F, col, prt, H, W, sigma, tau, want_parts, w
     state the backward needs."""
     nB = A.shape[0]
     Kinv = np.linalg.inv(Kn)
-    bbox = _footprints(A, Bv, RA, RB, Kn, H, W, sigma)
+    fp = _footprints(A, Bv, RA, RB, Kn, H, W, sigma)
     alpha = np.zeros((nB, H, W))
     parts = np.zeros((nB, N_PARTS, H, W)) if want_parts else np.zeros((1, 1, 1, 1))
     rgb = np.zeros((nB, H, W, 3)) if want_rgb else np.zeros((1, 1, 1, 1))
     depth = np.zeros((nB, H, W)) if want_depth else np.zeros((1, 1, 1))
-    _forward(A, Bv, RA, RB, Kinv, F, col, prt, bbox, H, W, float(sigma), float(tau), alpha, parts, rgb, depth,
+    _forward(A, Bv, RA, RB, Kinv, F, col, prt, fp, H, W, float(sigma), float(tau), alpha, parts, rgb, depth,
              bool(want_parts), bool(want_rgb), bool(want_depth))
     return (alpha, parts if want_parts else None, rgb if want_rgb else None, depth if want_depth else None), \
-        (A, Bv, RA, RB, Kinv, F, col, prt, bbox, H, W, float(sigma), float(tau))
+        (A, Bv, RA, RB, Kinv, F, col, prt, fp, H, W, float(sigma), float(tau))
 
 
 def _run_backward(state, gAl, gPa, gRgb, gDe):
-    A, Bv, RA, RB, Kinv, Fn, col, prt, bbox, H, W, sigma, tau = state
+    A, Bv, RA, RB, Kinv, Fn, col, prt, fp, H, W, sigma, tau = state
     nB, P = A.shape[:2]
     z = lambda g, shape: np.zeros(shape) if g is None else np.ascontiguousarray(g.detach().double().numpy())
     gA = np.zeros((nB, H, P, 3))
     gB = np.zeros((nB, H, P, 3))
     gRa = np.zeros((nB, H, P))
     gRb = np.zeros((nB, H, P))
-    _backward(A, Bv, RA, RB, Kinv, Fn, col, prt, bbox, H, W, sigma, tau, z(gAl, (nB, H, W)),
+    _backward(A, Bv, RA, RB, Kinv, Fn, col, prt, fp, H, W, sigma, tau, z(gAl, (nB, H, W)),
               z(gPa, (nB, N_PARTS, H, W)), z(gRgb, (nB, H, W, 3)), z(gDe, (nB, H, W)), gA, gB, gRa, gRb)
     return gA.sum(1), gB.sum(1), gRa.sum(1), gRb.sum(1)
 

@@ -14,8 +14,8 @@ articulation is exact.  Per pixel ray d (unit, camera frame) and primitive:
   rgb = alpha * sum W_i shade_i albedo_i; depth = sum W_i z_i d_z.
 
 Two implementations of exactly this model: ``"torch"`` (autograd; CPU or CUDA, any batch) and
-``"numba"`` (CPU kernels with a hand-written backward and per-primitive bounding-box culling;
-the real-time path on a laptop CPU).  Their values and gradients agree (tests/test_render_primitives.py).
+``"numba"`` (CPU kernels with a hand-written backward, per-row footprint culling and a one-pass
+Gauss-Newton kernel; the real-time path on a laptop CPU).  Their values and gradients agree (tests/test_render_primitives.py).
 """
 from __future__ import annotations
 
