@@ -60,6 +60,14 @@ def _active(lo, hi, x, act):
 
 
 @nb.njit(cache=True, inline="always")
+def _row_scratch(P):
+    """Per-row work arrays: coverage, depth, shade, occlusion weights and clamp flags, active list,
+    per-primitive intermediates st (s, interior, t, dist2, dist, r, da, du, den, e, h2>0, q<1), spans."""
+    return (np.zeros(P), np.zeros(P), np.zeros(P), np.zeros(P), np.zeros(P), np.zeros(P, dtype=np.int64),
+            np.zeros((P, 12)), np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64))
+
+
+@nb.njit(cache=True, inline="always")
 def _span_lin(c1, c0, a, b, lo, hi):
     """Intersect [lo, hi] with {x : a <= c1 x + c0 <= b}."""
     if abs(c1) < 1e-12:
@@ -198,6 +206,21 @@ def _visibility(al, z, act, na, zref, tau, E, clampd):
     return S + 1e-3
 
 
+@nb.njit(cache=True, inline="always")
+def _shade_sum(al, E, S, sh, color, act, na):
+    """Visibility-weighted shaded albedo sum_i W_i shade_i albedo_i (before the alpha factor)."""
+    Q0 = 0.0
+    Q1 = 0.0
+    Q2 = 0.0
+    for k in range(na):
+        i = act[k]
+        Wn = al[i] * E[i] / S
+        Q0 += Wn * sh[i] * color[i, 0]
+        Q1 += Wn * sh[i] * color[i, 1]
+        Q2 += Wn * sh[i] * color[i, 2]
+    return Q0, Q1, Q2
+
+
 @nb.njit(cache=True, parallel=True, fastmath=False)
 def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o, parts_o, rgb_o, depth_o,
              want_parts, want_rgb, want_depth):
@@ -205,16 +228,8 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
     for job in nb.prange(nB * H):
         bi = job // H
         y = job % H
-        al = np.zeros(P)
-        z = np.zeros(P)
-        sh = np.zeros(P)
-        act = np.zeros(P, dtype=np.int64)
-        st = np.zeros((P, 12))
-        E = np.zeros(P)
-        clampd = np.zeros(P)
         f = F[bi]
-        lo = np.zeros(P, dtype=np.int64)
-        hi = np.zeros(P, dtype=np.int64)
+        al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
             na = _active(lo, hi, x, act)
@@ -228,18 +243,13 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
             if na == 0:
                 continue
             S = _visibility(al, z, act, na, zref, tau, E, clampd)
-            c0 = 0.0
-            c1 = 0.0
-            c2 = 0.0
+            c0, c1, c2 = _shade_sum(al, E, S, sh, color, act, na)
             dep = 0.0
             for k in range(na):
                 i = act[k]
                 Wn = al[i] * E[i] / S
                 if want_parts:
                     parts_o[bi, part[i], y, x] += alpha * Wn
-                c0 += Wn * sh[i] * color[i, 0]
-                c1 += Wn * sh[i] * color[i, 1]
-                c2 += Wn * sh[i] * color[i, 2]
                 dep += Wn * z[i]
             alpha_o[bi, y, x] = alpha
             if want_rgb:
@@ -258,16 +268,8 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau,
         bi = job // H
         y = job % H
         f = F[bi]
-        al = np.zeros(P)
-        z = np.zeros(P)
-        sh = np.zeros(P)
-        E = np.zeros(P)
-        clampd = np.zeros(P)
-        act = np.zeros(P, dtype=np.int64)
-        st = np.zeros((P, 12))   # s, interior, t, dist2, dist, r, da, du, den, e, h2pos, q<1
+        al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
         Ppart = np.zeros(N_PARTS)
-        lo = np.zeros(P, dtype=np.int64)
-        hi = np.zeros(P, dtype=np.int64)
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
             na = _active(lo, hi, x, act)
@@ -279,18 +281,12 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau,
             if na == 0:
                 continue
             S = _visibility(al, z, act, na, zref, tau, E, clampd)
-            Q0 = 0.0
-            Q1 = 0.0
-            Q2 = 0.0
+            Q0, Q1, Q2 = _shade_sum(al, E, S, sh, color, act, na)
             for p in range(N_PARTS):
                 Ppart[p] = 0.0
             for k in range(na):
                 i = act[k]
-                Wn = al[i] * E[i] / S
-                Q0 += Wn * sh[i] * color[i, 0]
-                Q1 += Wn * sh[i] * color[i, 1]
-                Q2 += Wn * sh[i] * color[i, 2]
-                Ppart[part[i]] += Wn
+                Ppart[part[i]] += al[i] * E[i] / S
             g0, g1, g2 = gRgb[bi, y, x, 0], gRgb[bi, y, x, 1], gRgb[bi, y, x, 2]
             gD = gDe[bi, y, x] * dz
             gal_tot = gAl[bi, y, x] + g0 * Q0 + g1 * Q1 + g2 * Q2
@@ -411,15 +407,7 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
         bi = job // H
         y = job % H
         f = F[bi]
-        al = np.zeros(P)
-        z = np.zeros(P)
-        sh = np.zeros(P)
-        E = np.zeros(P)
-        clampd = np.zeros(P)
-        act = np.zeros(P, dtype=np.int64)
-        st = np.zeros((P, 12))
-        lo = np.zeros(P, dtype=np.int64)
-        hi = np.zeros(P, dtype=np.int64)
+        al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
         G = np.zeros((3, 9))         # d(e, z, shade)/d state of one primitive
         Jr = np.zeros((4, 9))        # rows: alpha, r, g, b
         res = np.zeros(4)
@@ -447,12 +435,7 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
             if na > 0:
                 if use_rgb:
                     S = _visibility(al, z, act, na, zref, tau, E, clampd)
-                    for k in range(na):
-                        i = act[k]
-                        Wn = al[i] * E[i] / S
-                        Q0 += Wn * sh[i] * color[i, 0]
-                        Q1 += Wn * sh[i] * color[i, 1]
-                        Q2 += Wn * sh[i] * color[i, 2]
+                    Q0, Q1, Q2 = _shade_sum(al, E, S, sh, color, act, na)
                 alpha_o[bi, y, x] = alpha
             nres = 1
             res[0] = w_sil * v * (alpha - mask[y, x])
