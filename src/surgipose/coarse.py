@@ -380,16 +380,21 @@ def _polish(renderer, model, Ks, views, cands, lm: LMConfig):
     return best
 
 
-def joint_recheck(renderer, model, camera: Camera, mask: np.ndarray, Ks, views, T, q, cfg: CoarseConfig | None = None):
-    """The wrist / jaw search of the coarse estimator (plus the 180-degree roll twin) at a known shaft
-    pose: -> the best refined (T, q, cost, hard IoU) or None.  The tracker runs it now and then, so
-    that a jaw configuration chosen in an ambiguous view is corrected once the view tells."""
+def joint_recheck(renderer, model, camera: Camera, mask: np.ndarray, Ks, views, T, q, cfg: CoarseConfig | None = None,
+                  keep: int = 2, lm_iters: int = 4):
+    """The wrist / jaw grid of the coarse estimator at a known shaft pose: when some joint values
+    explain the distal silhouette better than ``q`` does, the best ``keep`` are refined -> the best
+    (T, q, cost, hard IoU); None when ``q`` already scores best (the usual case: one batched forward
+    pass).  The tracker runs it now and then, so that a jaw configuration chosen in an ambiguous view
+    is corrected once the view tells."""
     cfg = cfg or CoarseConfig()
-    obs_j, K_j, _ = make_observation(camera, mask, None, distal_window(mask), cfg.joint_size, torch.float32)
-    cand = _joint_search(renderer, model, K_j, obs_j, np.asarray(T, float), np.asarray(q, float), cfg,
-                         replace(cfg.weights, rgb=0.0))
-    return _polish(renderer, model, Ks, views, cand + [_roll_flip(np.asarray(T, float), np.asarray(q, float))],
-                   LMConfig(max_iters=cfg.lm_iters))
+    T, q = np.asarray(T, float), np.asarray(q, float)
+    obs_j, K_j, _ = make_observation(camera, mask, None, distal_window(mask), cfg.score_size, torch.float32)
+    grid, sc = _joint_grid_scores(renderer, model, K_j, obs_j, T, q, cfg, replace(cfg.weights, rgb=0.0))
+    better = [i for i in torch.argsort(sc).tolist() if sc[i] < 0.98 * sc[-1]][:keep]      # sc[-1]: q itself
+    if not better:
+        return None
+    return _polish(renderer, model, Ks, views, [(T, grid[i]) for i in better], LMConfig(max_iters=lm_iters))
 
 
 def _roll_flip(T, q):
@@ -401,17 +406,22 @@ def _roll_flip(T, q):
     return Tf, q_dvrk_to_model(np.array([-p, -y, j]))
 
 
-def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):
-    """Wrist pitch x yaw x jaw grid at a fixed shaft pose, scored forward-only on the distal crop;
-    -> the best ``joint_keep`` (T, q) (the current joints among the candidates)."""
+def _joint_grid_scores(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):
+    """Wrist pitch x yaw x jaw grid (within the limits) at a fixed shaft pose, plus ``q`` last, scored
+    forward-only -> (grid (N, 3), scores (N,))."""
     grid = [q_dvrk_to_model(np.array([p, y, j])) for p in np.radians(cfg.grid_pitch_deg)
             for y in np.radians(cfg.grid_yaw_deg) for j in np.radians(cfg.grid_jaw_deg)]
     grid = np.array([g for g in grid if model.spec.limits.contains(g)] + [q])
     Tb = np.broadcast_to(T, (len(grid), 4, 4))
     sc = score(renderer, obs, K, torch.tensor(Tb, dtype=torch.float32), torch.tensor(grid, dtype=torch.float32),
                weights)
-    keep = torch.argsort(sc)[: cfg.joint_keep].tolist()
-    return [(T, grid[i]) for i in keep]
+    return grid, sc
+
+
+def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):
+    """The best ``joint_keep`` (T, q) of the joint grid at a fixed shaft pose."""
+    grid, sc = _joint_grid_scores(renderer, model, K, obs, T, q, cfg, weights)
+    return [(T, grid[i]) for i in torch.argsort(sc)[: cfg.joint_keep].tolist()]
 
 
 def _diverse(Ts: np.ndarray, order: np.ndarray, k: int, min_mm: float = 4.0, min_deg: float = 25.0) -> list:

@@ -138,7 +138,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             T_pred[:3, 3] = vel[0][:3, 3] + (vel[0][:3, 3] - vel[1][:3, 3])
         try:
             tc = time.perf_counter()
-            Ks, obs, _ = make_views(camera, mask, rgb, cfg.crop_size, cfg.full_size)
+            needs_rgb = cfg.method != "lm" or cfg.lm.w_rgb > 0      # LM fits silhouettes by default
+            Ks, obs, _ = make_views(camera, mask, rgb if needs_rgb else None, cfg.crop_size, cfg.full_size)
             add("crop", tc)
             to = time.perf_counter()
             if cfg.method == "lm":
