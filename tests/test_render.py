@@ -266,3 +266,24 @@ def test_gauss_newton_kernel_matches_autograd_and_finite_differences(tool, w_rgb
         np.testing.assert_allclose(JtJ, (J.T @ J).numpy(), rtol=1e-5, atol=1e-6 * np.abs(JtJ).max())
     # cost-only pass (the LM trial step) gives the same cost
     assert r.gauss_newton(T, q, K, mask, tgt if w_rgb else None, valid, ws, w_rgb, False)[2] == pytest.approx(cost)
+
+
+def test_lm_joint_prior_holds_joints(tool):
+    """LMConfig.w_prior_q pulls the joints toward q_ref: a huge weight keeps them, none lets the
+    image move them back toward the truth."""
+    from surgipose.crop import make_views
+    from surgipose.refine import LMConfig, refine_lm
+
+    cam, Tgt, qgt = _scene(tool)
+    mask = mesh_mask(tool, Tgt, qgt, cam.K, cam.height, cam.width, max_faces=None)
+    Ks, obs, _ = make_views(cam, mask, None, 128, 96)
+    q0 = qgt + np.array([0.0, 0.12, -0.12])
+    free = refine_lm(tool_renderer(tool), tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), LMConfig(max_iters=8))
+    held = refine_lm(tool_renderer(tool), tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0),
+                     LMConfig(max_iters=8, w_prior_q=1e3))
+    assert np.abs(free.q[0].numpy() - qgt).max() < 0.05
+    assert np.abs(held.q[0].numpy() - q0).max() < 0.01
+
+
+def tool_renderer(tool):
+    return PrimitiveRenderer(tool, get_primitives(tool), "numba")

@@ -237,6 +237,7 @@ class LMConfig:
     lam0: float = 1e-3
     tol: float = 1e-7                 # stop when the relative cost decrease is below tol
     jacobian: str = "analytic"        # "analytic" (renderers with a Gauss-Newton kernel) or "fd"
+    w_prior_q: float = 0.0            # weight of |q - q_ref|^2 (rad^2): holds joints the image cannot see
     steps: tuple = (5e-4, 2e-5, 4e-5, 1e-3)     # FD steps: rotation rad, lateral m, depth m, joints rad
     w_sil: float = 1.0
     w_rgb: float = 0.0
@@ -270,8 +271,9 @@ def _residuals(out, obs: Observation, cfg: LMConfig) -> torch.Tensor:
 
 
 def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tensor, q0: torch.Tensor,
-              cfg: LMConfig | None = None) -> RefineResult:
-    """Refine ONE hypothesis (T0 (4,4) or (1,4,4), q0 (3,)) with Levenberg-Marquardt."""
+              cfg: LMConfig | None = None, q_ref=None) -> RefineResult:
+    """Refine ONE hypothesis (T0 (4,4) or (1,4,4), q0 (3,)) with Levenberg-Marquardt.  With
+    ``cfg.w_prior_q > 0`` the joints are pulled toward ``q_ref`` (default: q0)."""
     cfg = cfg or LMConfig()
     dtype = torch.float64
     T0 = torch.as_tensor(T0, dtype=dtype).reshape(4, 4)
@@ -322,6 +324,20 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 J = ((resid(Tp, qp) - r) / h[:, None]).T           # (N, 9) forward differences
                 ne = ((J.T @ J).numpy(), (J.T @ r).numpy())
             return ne, float(r @ r), [o.alpha[0] for o in outs]
+
+    if cfg.w_prior_q > 0:            # joint prior: r_p = sqrt(w) (q - q_ref), J_p = sqrt(w) on the joint columns
+        qr = (q0 if q_ref is None else torch.as_tensor(q_ref, dtype=dtype).reshape(3)).numpy().copy()
+        lm_eval_img, w_p = lm_eval, cfg.w_prior_q
+
+        def lm_eval(T, q, want_j):
+            ne, cost, alphas = lm_eval_img(T, q, want_j)
+            d = q.numpy() - qr
+            if ne is not None:
+                JtJ, g = ne[0].copy(), ne[1].copy()
+                JtJ[6:, 6:] += w_p * np.eye(3)
+                g[6:] += w_p * d
+                ne = (JtJ, g)
+            return ne, cost + w_p * float(d @ d), alphas
 
     lam = cfg.lam0
     hist, reason, it = [], "max_iters", 0

@@ -38,7 +38,7 @@ class TrackConfig:
     use_rgb: bool = True
     prior_weight: float = 0.0
     method: str = "lm"                 # per-frame refinement: "lm" (Levenberg-Marquardt) or "adam"
-    lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3))
+    lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01))   # joints held where unseen
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
