@@ -38,6 +38,8 @@ def main():
     ap.add_argument("--init", default="coarse", choices=["coarse", "gt"])
     ap.add_argument("--method", default="lm", choices=["lm", "adam", "paper"],
                     help="paper: the seed's configuration (3x3x36 coarse, SSIM+MSE Adam, <= 10 iterations per frame)")
+    ap.add_argument("--joint-prior", type=float, default=None,
+                    help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     model = load_tool(a.tool)
@@ -69,6 +71,8 @@ def main():
                     cfg = TrackConfig(method="adam", refine=rc, coarse=CoarseConfig(mode="paper"))
                 else:
                     cfg = TrackConfig(method=a.method)
+                    if a.joint_prior is not None:
+                        cfg.lm.w_prior_q = a.joint_prior
                 prev = None
                 frames = list(iter_frames(paths["video"]))
                 if a.init == "gt":
