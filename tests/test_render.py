@@ -1,13 +1,12 @@
 """Round-cone renderer: numba == torch (values and gradients), FD gradients for pose and joints,
 exactness for the built-in tool, crop intrinsics, refinement and bad input."""
-import math
 
 import numpy as np
 import pytest
 import torch
 
 from surgipose.camera import Camera, crop_image
-from surgipose.geometry import axis_angle_to_matrix, rotvec_to_matrix
+from surgipose.geometry import axis_angle_to_matrix
 from surgipose.render.fit import get_primitives, mesh_mask, random_views
 from surgipose.render.primitives import PrimitiveRenderer, render_torch
 
@@ -63,7 +62,6 @@ def test_pose_and_joint_gradients_match_finite_differences(tool, backend):
     T, q, K = _views(tool, 1, 32, seed=7)
     g = torch.Generator().manual_seed(1)
     W = torch.randn(1, 32, 32, generator=g, dtype=torch.float64)
-    Wc = torch.randn(1, 32, 32, 3, generator=g, dtype=torch.float64)
 
     def loss(x):
         R = axis_angle_to_matrix(x[:3]) @ T[0, :3, :3]

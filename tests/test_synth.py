@@ -12,7 +12,7 @@ import pytest
 
 from conftest import BENCH, LND_2026, need_shared
 from surgipose.camera import Camera
-from surgipose.geometry import np_invert, np_transform
+from surgipose.geometry import np_transform
 
 W, H = 160, 120
 K_OFF = np.array([[212.0, 0.0, 71.3], [0.0, 188.0, 52.6], [0.0, 0.0, 1.0]])   # off-centre, fx != fy

@@ -14,7 +14,7 @@ import trimesh
 from conftest import LND_2024, LND_2026, need_shared
 from surgipose import cli
 from surgipose.joints import q_dvrk_to_model
-from surgipose.tool import ToolModelError, builtin_lnd, load_tool, load_urdf, write_urdf
+from surgipose.tool import ToolModelError, load_tool, load_urdf, write_urdf
 from surgipose.tool.model import JointMapping, ToolSpec
 
 RNG = np.random.default_rng(2026)

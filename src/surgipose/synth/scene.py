@@ -20,7 +20,7 @@ centre is covered by a tool triangle -- the same rule as rasterising ``Camera.pr
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
