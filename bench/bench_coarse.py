@@ -7,18 +7,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_refine import errors, random_state  # noqa: E402
-from surgipose.camera import Camera  # noqa: E402
+from bench_refine import errors, random_state, setup  # noqa: E402
 from surgipose.coarse import CoarseConfig, coarse_estimate  # noqa: E402
-from surgipose.render.fit import get_primitives  # noqa: E402
-from surgipose.render.primitives import PrimitiveRenderer  # noqa: E402
 from surgipose.synth.scene import SynthScene  # noqa: E402
-from surgipose.tool import load_tool  # noqa: E402
 
 
 def main():
@@ -29,10 +24,7 @@ def main():
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--verbose", action="store_true", help="one line per frame")
     a = ap.parse_args()
-    torch.set_num_threads(1)
-    model = load_tool(a.tool)
-    r = PrimitiveRenderer(model, get_primitives(model))
-    cam = Camera.default()
+    model, r, cam = setup(a.tool)
     rng = np.random.default_rng(a.seed)
     rows, secs = [], []
     with SynthScene(model, cam) as sc:

@@ -119,6 +119,13 @@ def run(model, renderer, camera, trials, cfg, condition, seed=0, size=128, use_p
     return med
 
 
+def setup(tool: str):
+    """One torch thread, the tool model, its default renderer and the default 640x480 camera."""
+    torch.set_num_threads(1)
+    model = load_tool(tool)
+    return model, PrimitiveRenderer(model, get_primitives(model)), Camera.default()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--tool", default="builtin")
@@ -129,10 +136,7 @@ def main():
     ap.add_argument("--lm-iters", type=int, default=8, help="Levenberg-Marquardt polish iterations (0: Adam only)")
     ap.add_argument("--no-parts", action="store_true", help="do not use the per-part masks")
     a = ap.parse_args()
-    torch.set_num_threads(1)
-    model = load_tool(a.tool)
-    renderer = PrimitiveRenderer(model, get_primitives(model))
-    cam = Camera.default()
+    model, renderer, cam = setup(a.tool)
     cfg = RefineConfig(max_iters=a.iters)
     cfg.weights.parts = 1.0
     lm = LMConfig(max_iters=a.lm_iters) if a.lm_iters > 0 else None

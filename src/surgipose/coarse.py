@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .crop import distal_window, make_observation, make_views
+from .crop import make_observation, make_views
 from .geometry import rotvec_to_matrix
 from .joints import q_dvrk_to_model, q_model_to_dvrk
 from .objective import LossWeights, loss_terms, total_loss
@@ -53,7 +53,6 @@ class CoarseConfig:
     jaw_deg: float = 15.0
     jaw_open_deg: tuple = (10.0, 45.0, 75.0)     # jaw openings tried in the shaft-edge hypotheses
     axis_scan_mm: tuple = (-20.0, 6.0, 2.0)      # shaft-edge hypotheses: wrist position along the axis (from, to, step)
-    axis_depth_scales: tuple = (1.0,)  # ... and the axis' depth (scale about the camera centre)
     grid_pitch_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_yaw_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_jaw_deg: tuple = (0.0, 20.0, 40.0, 60.0, 80.0)
@@ -182,7 +181,7 @@ def shaft_from_mask(mask: np.ndarray, camera: Camera, radius: float):
     import cv2
 
     H, W = mask.shape
-    far, ax, width, c = mask_geometry(mask)[:4]
+    far, ax, width, c = mask_geometry(mask)
     ys, xs = np.nonzero(mask)
     pts = np.stack([xs, ys], 1).astype(float)
     dist_far = np.linalg.norm(pts - far, axis=1)
@@ -257,16 +256,13 @@ def shaft_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig)
     qs_w = [q_dvrk_to_model(np.array([wp, wy, math.radians(jw)]))
             for wp in np.radians(cfg.wrist_deg) for wy in np.radians(cfg.wrist_deg) for jw in cfg.jaw_open_deg]
     Ts, qs = [], []
-    # the axis' depth is the least well conditioned part (near-parallel edges): scaling the scene about
-    # the camera centre keeps the image line of the axis and the tip pixel, so scan that scale too
-    for sc, ds in itertools.product(cfg.axis_depth_scales,
-                                    np.arange(cfg.axis_scan_mm[0], cfg.axis_scan_mm[1] + 1e-9, cfg.axis_scan_mm[2]) * 1e-3):
+    for ds in np.arange(cfg.axis_scan_mm[0], cfg.axis_scan_mm[1] + 1e-9, cfg.axis_scan_mm[2]) * 1e-3:
         for roll in np.linspace(0, 2 * math.pi, cfg.n_roll, endpoint=False):
             R = _shaft_rotation(d, roll)
             for qw in qs_w:
                 T = np.eye(4)
                 T[:3, :3] = R
-                T[:3, 3] = sc * (origin0 + ds * d)
+                T[:3, 3] = origin0 + ds * d
                 Ts.append(T)
                 qs.append(qw)
     return np.array(Ts), np.array(qs)
@@ -274,7 +270,7 @@ def shaft_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig)
 
 def paper_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
     """3 x 3 grid around the mask centre x 36 rotations about the camera z axis (seed paper)."""
-    _, ax, width, c = mask_geometry(mask)[:4]
+    _, ax, width, c = mask_geometry(mask)
     f = 0.5 * (camera.fx + camera.fy)
     z = f * 2 * model.shaft_radius / width
     Kinv = np.linalg.inv(camera.K)
@@ -312,9 +308,10 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
     if mask.sum() < 10:
         raise ValueError("mask too small for a coarse estimate")
     dtype = torch.float32
-    win = distal_window(mask)
-    Ks, views, _ = make_views(camera, mask, image, cfg.refine_size, cfg.full_size, dtype=dtype)
     lm = LMConfig(max_iters=cfg.lm_iters)
+    Ks, views, wins = make_views(camera, mask, image if lm.uses_rgb else None, cfg.refine_size, cfg.full_size,
+                                 dtype=dtype)
+    win = wins[-1]                           # the distal window
     if cfg.mode == "paper":
         Ts, qs = paper_hypotheses(model, camera, mask, cfg)
         obs, K, _ = make_observation(camera, mask, image, win, cfg.score_size, dtype)
@@ -380,16 +377,17 @@ def _polish(renderer, model, Ks, views, cands, lm: LMConfig):
     return best
 
 
-def joint_recheck(renderer, model, camera: Camera, mask: np.ndarray, Ks, views, T, q, cfg: CoarseConfig | None = None,
-                  keep: int = 2, lm_iters: int = 4):
+def joint_recheck(renderer, model, camera: Camera, mask: np.ndarray, window, Ks, views, T, q,
+                  cfg: CoarseConfig | None = None, keep: int = 2, lm_iters: int = 4):
     """The wrist / jaw grid of the coarse estimator at a known shaft pose: when some joint values
     explain the distal silhouette better than ``q`` does, the best ``keep`` are refined -> the best
     (T, q, cost, hard IoU); None when ``q`` already scores best (the usual case: one batched forward
     pass).  The tracker runs it now and then, so that a jaw configuration chosen in an ambiguous view
-    is corrected once the view tells."""
+    is corrected once the view tells.  ``window``: the distal crop window (the tracker's); scored at
+    ``cfg.score_size`` (coarser than the coarse estimator's ``joint_size``: it runs every few frames)."""
     cfg = cfg or CoarseConfig()
     T, q = np.asarray(T, float), np.asarray(q, float)
-    obs_j, K_j, _ = make_observation(camera, mask, None, distal_window(mask), cfg.score_size, torch.float32)
+    obs_j, K_j, _ = make_observation(camera, mask, None, window, cfg.score_size, torch.float32)
     grid, sc = _joint_grid_scores(renderer, model, K_j, obs_j, T, q, cfg, replace(cfg.weights, rgb=0.0))
     better = [i for i in torch.argsort(sc).tolist() if sc[i] < 0.98 * sc[-1]][:keep]      # sc[-1]: q itself
     if not better:

@@ -65,7 +65,7 @@ def make_observation(camera: Camera, mask: np.ndarray, image: np.ndarray | None,
     valid = crop_valid(mask.shape, x0, y0, w, h, size)
     rgb = None
     if image is not None:
-        img = image if image.dtype == np.float32 else _float_image(image)
+        img = _float_image(image)
         rgb = torch.as_tensor(crop_image(img, x0, y0, w, h, size, "area"), dtype=dtype, device=device)
     obs = Observation(torch.as_tensor(m, dtype=dtype, device=device), rgb,
                       torch.as_tensor(valid, device=device))

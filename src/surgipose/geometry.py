@@ -96,14 +96,25 @@ def np_invert(T: np.ndarray) -> np.ndarray:
     return out
 
 
-def rotvec_to_matrix(v) -> np.ndarray:
+def np_skew(v) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices (numpy)."""
     v = np.asarray(v, dtype=float)
-    th = np.linalg.norm(v)
-    if th < 1e-12:
-        return np.eye(3)
-    k = v / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+    S = np.zeros(v.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return S
+
+
+def rotvec_to_matrix(v) -> np.ndarray:
+    """Rodrigues' formula: a rotation vector (3,) -> (3, 3), or a batch (..., 3) -> (..., 3, 3)."""
+    v = np.asarray(v, dtype=float)
+    th = np.linalg.norm(v, axis=-1)[..., None, None]
+    K = np_skew(v)
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    s = np.where(small, 1.0, np.sin(ths) / ths)
+    c = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+    return np.eye(3) + s * K + c * (K @ K)
 
 
 def rotvec_from_matrix(R) -> np.ndarray:

@@ -247,6 +247,11 @@ class LMConfig:
     # the tool away -- a depth bias of ~0.9 mm at sigma 0.7 px vs ~0.2 mm at 0.35 px on 128^2 crops
     render: RenderSettings = field(default_factory=lambda: RenderSettings(sigma_px=0.35, want_depth=False))
 
+    @property
+    def uses_rgb(self) -> bool:
+        """Whether the fit reads the colour crop (callers can skip making it otherwise)."""
+        return self.w_rgb > 0
+
 
 def _apply(T0: torch.Tensor, q0: torch.Tensor, x: torch.Tensor):
     """states (N, 9) increments [omega(3), t(3), dq(3)] on (T0, q0) -> (T (N,4,4), q (N,3))."""
@@ -271,9 +276,9 @@ def _residuals(out, obs: Observation, cfg: LMConfig) -> torch.Tensor:
 
 
 def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tensor, q0: torch.Tensor,
-              cfg: LMConfig | None = None, q_ref=None) -> RefineResult:
+              cfg: LMConfig | None = None) -> RefineResult:
     """Refine ONE hypothesis (T0 (4,4) or (1,4,4), q0 (3,)) with Levenberg-Marquardt.  With
-    ``cfg.w_prior_q > 0`` the joints are pulled toward ``q_ref`` (default: q0)."""
+    ``cfg.w_prior_q > 0`` the joints are pulled toward their starting value q0 (projected)."""
     cfg = cfg or LMConfig()
     dtype = torch.float64
     T0 = torch.as_tensor(T0, dtype=dtype).reshape(4, 4)
@@ -325,8 +330,8 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 ne = ((J.T @ J).numpy(), (J.T @ r).numpy())
             return ne, float(r @ r), [o.alpha[0] for o in outs]
 
-    if cfg.w_prior_q > 0:            # joint prior: r_p = sqrt(w) (q - q_ref), J_p = sqrt(w) on the joint columns
-        qr = (q0 if q_ref is None else torch.as_tensor(q_ref, dtype=dtype).reshape(3)).numpy().copy()
+    if cfg.w_prior_q > 0:            # joint prior: r_p = sqrt(w) (q - q0), J_p = sqrt(w) on the joint columns
+        qr = q0.numpy().copy()
         lm_eval_img, w_p = lm_eval, cfg.w_prior_q
 
         def lm_eval(T, q, want_j):

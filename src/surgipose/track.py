@@ -36,7 +36,6 @@ class TrackConfig:
     joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
     min_mask_px: int = 30
     use_rgb: bool = True
-    prior_weight: float = 0.0
     method: str = "lm"                 # per-frame refinement: "lm" (Levenberg-Marquardt) or "adam"
     lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01))   # joints held where unseen
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
@@ -138,8 +137,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             T_pred[:3, 3] = vel[0][:3, 3] + (vel[0][:3, 3] - vel[1][:3, 3])
         try:
             tc = time.perf_counter()
-            needs_rgb = cfg.method != "lm" or cfg.lm.w_rgb > 0      # LM fits silhouettes by default
-            Ks, obs, _ = make_views(camera, mask, rgb if needs_rgb else None, cfg.crop_size, cfg.full_size)
+            needs_rgb = cfg.method != "lm" or cfg.lm.uses_rgb      # LM fits silhouettes by default
+            Ks, obs, wins = make_views(camera, mask, rgb if needs_rgb else None, cfg.crop_size, cfg.full_size)
             add("crop", tc)
             to = time.perf_counter()
             if cfg.method == "lm":
@@ -157,7 +156,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                            float(res.loss[0]), iou, int(res.iterations[0]))
                 if joint_check and cfg.method == "lm":
                     tj = time.perf_counter()
-                    b = joint_recheck(renderer, model, camera, mask, Ks, obs, tracked[1], tracked[2], cfg.coarse)
+                    b = joint_recheck(renderer, model, camera, mask, wins[-1], Ks, obs, tracked[1], tracked[2],
+                                      cfg.coarse)
                     add("joint_check", tj)
                     if b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou:
                         tracked = ("tracked", b[0], b[1], b[2], b[3], tracked[5])

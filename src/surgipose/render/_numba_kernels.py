@@ -15,6 +15,8 @@ import numba as nb
 import numpy as np
 import torch
 
+from ..geometry import np_skew
+
 AMBIENT = 0.35
 N_PARTS = 4
 CUT = 16.0      # a primitive whose edge is more than CUT sigma away (coverage < 1.1e-7) is skipped
@@ -639,14 +641,6 @@ def render_numba(a, b, ra, rb, K, f, color, part, H, W, sigma, tau):
                            int(H), int(W), sigma, tau)
 
 
-def _skew(v):
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    S = np.zeros(v.shape + (3,))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return S
-
-
 def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, tgt, valid, w_sil, w_rgb, want_j,
                       sigma, tau):
     """See :meth:`PrimitiveRenderer.gauss_newton`."""
@@ -660,7 +654,7 @@ def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, 
         p_s = np.einsum("pij,pj->pi", Tp[:, :3, :3], pl) + Tp[:, :3, 3]      # shaft frame
         v = p_s @ R0.T                                                   # R0 p_s
         ends.append(v + t0)
-        M[0, :, 3 * e:3 * e + 3, 0:3] = -_skew(v)                        # d/d omega (left increment)
+        M[0, :, 3 * e:3 * e + 3, 0:3] = -np_skew(v)                        # d/d omega (left increment)
         M[0, :, 3 * e:3 * e + 3, 3:6] = np.eye(3)
         for i, sign, jtype, down, w, o in screws:
             sel = down[li]

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import trimesh
 
-from ..geometry import look_at
+from ..geometry import look_at, np_invert
 from ..tool.model import PARTS, ToolModel
 from .primitives import PrimitiveRenderer, PrimitiveSet, _numba_available, render_torch
 
@@ -290,7 +290,7 @@ def snap_shaft(model: ToolModel, prims: PrimitiveSet, behind: float = 2e-3) -> P
         if max(a[2], b[2]) < -behind:
             a[:2] = 0.0
             b[:2] = 0.0
-            Ti = np.linalg.inv(T)
+            Ti = np_invert(T)
             p.a[i] = Ti[:3, :3] @ a + Ti[:3, 3]
             p.b[i] = Ti[:3, :3] @ b + Ti[:3, 3]
             p.ra[i] = p.rb[i] = r

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import trimesh
 
-from ..geometry import axis_angle_to_matrix, np_invert
+from ..geometry import axis_angle_to_matrix, np_invert, rotvec_to_matrix
 from ..errors import SurgiposeError
 from ..joints import JOINT_NAMES, JointLimits
 
@@ -303,7 +303,7 @@ class ToolModel:
                     M[:, :3, :3] = np.eye(3)
                     M[:, :3, 3] = ang[:, None] * axis
                 else:
-                    M[:, :3, :3] = _rodrigues_np(ang[:, None] * axis)
+                    M[:, :3, :3] = rotvec_to_matrix(ang[:, None] * axis)
                 screws.append([i, float(m.sign), j.type, [], w, Tj[:, :3, 3].copy()])
                 up.append(len(screws) - 1)
                 Tj = Tj @ M
@@ -385,19 +385,6 @@ def _cluster_to(v: np.ndarray, f: np.ndarray, max_faces: int):
         if hi / lo < 1.02:
             break
     return best
-
-
-def _rodrigues_np(v: np.ndarray) -> np.ndarray:
-    """Rotation matrices (B, 3, 3) from rotation vectors (B, 3)."""
-    th = np.linalg.norm(v, axis=-1)[:, None, None]
-    Kx = np.zeros(v.shape[:-1] + (3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    s = np.where(small, 1.0, np.sin(ths) / ths)
-    c = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
-    return np.eye(3) + s * Kx + c * (Kx @ Kx)
 
 
 def _tube(radius: float, z0: float, z1: float, sections: int = 32, ring_step: float = 0.01) -> trimesh.Trimesh:
