@@ -22,6 +22,7 @@ from surgipose.geometry import rotvec_to_matrix
 from surgipose.joints import q_dvrk_to_model
 from surgipose.refine import LMConfig, RefineConfig, refine, refine_lm
 from surgipose.render.fit import get_primitives
+from surgipose.render.mesh import MeshRenderer
 from surgipose.render.primitives import PrimitiveRenderer
 from surgipose.tool import load_tool
 
@@ -80,7 +81,8 @@ def parts_stack(parts_img):
     return np.stack([(parts_img == k) for k in (1, 2, 3, 4)]).astype(np.float32)
 
 
-def run(model, renderer, camera, trials, cfg, condition, seed=0, size=128, use_parts=True, lm=None):
+def run(model, renderer, camera, trials, cfg, condition, seed=0, size=128, use_parts=True, lm=None, mesh=None,
+        mesh_lm=None):
     from surgipose.synth.noise import noisy_mask
     from surgipose.synth.scene import Lighting, SynthScene
 
@@ -110,8 +112,13 @@ def run(model, renderer, camera, trials, cfg, condition, seed=0, size=128, use_p
                 T0, q0 = res.T_camera_shaft[0], res.q[0]
             if lm is not None:      # Levenberg-Marquardt (after Adam, or alone with --iters 0)
                 res = refine_lm(renderer, model, Ks, obs, torch.as_tensor(T0), torch.as_tensor(q0), lm)
+            if mesh is not None:    # exact-mesh Levenberg-Marquardt polish (silhouettes)
+                res = refine_lm(mesh, model, Ks, obs, res.T_camera_shaft[0], res.q[0], mesh_lm)
             ms.append(1e3 * (time.perf_counter() - t))
             rows.append(errors(model, res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(), Tg, qg))
+    if os.environ.get("BENCH_VERBOSE"):
+        for r in rows:
+            print("   ", " ".join(f"{k}={v:.2f}" for k, v in r.items()))
     keys = rows[0].keys()
     med = {k: float(np.median([abs(r[k]) if k != "depth_mm" else r[k] for r in rows])) for k in keys}
     med["ms_total"] = float(np.median(ms))
@@ -135,18 +142,21 @@ def main():
     ap.add_argument("--conditions", default="clean,noisy_mask,render_diff")
     ap.add_argument("--lm-iters", type=int, default=8, help="Levenberg-Marquardt polish iterations (0: Adam only)")
     ap.add_argument("--no-parts", action="store_true", help="do not use the per-part masks")
+    ap.add_argument("--mesh-iters", type=int, default=0, help="then LM iterations with the exact-mesh renderer")
     a = ap.parse_args()
     model, renderer, cam = setup(a.tool)
+    mesh = MeshRenderer(model) if a.mesh_iters > 0 else None
     cfg = RefineConfig(max_iters=a.iters)
     cfg.weights.parts = 1.0
     lm = LMConfig(max_iters=a.lm_iters) if a.lm_iters > 0 else None
     print(f"tool {model.name}, {a.trials} trials, start 5 mm / 10 deg / 10 deg joints, crop {a.size}^2, "
-          f"Adam {a.iters} its + LM {a.lm_iters} its; medians (ms_total per image)")
+          f"Adam {a.iters} its + LM {a.lm_iters} its + mesh LM {a.mesh_iters} its; medians (ms_total per image)")
     hdr = ["condition", "tip_mm", "origin_mm", "depth_mm", "shaft_deg", "roll_deg", "pitch_deg", "yaw_deg", "jaw_deg",
            "ms_total", "n"]
     print(" ".join(f"{h:>11}" for h in hdr))
     for cond in a.conditions.split(","):
-        m = run(model, renderer, cam, a.trials, cfg, cond, size=a.size, lm=lm, use_parts=not a.no_parts)
+        m = run(model, renderer, cam, a.trials, cfg, cond, size=a.size, lm=lm, use_parts=not a.no_parts, mesh=mesh,
+                mesh_lm=LMConfig(max_iters=a.mesh_iters))
         print(" ".join([f"{cond:>11}"] + [f"{m[h]:>11.2f}" if h != "n" else f"{m[h]:>11d}" for h in hdr[1:]]))
         sys.stdout.flush()
 

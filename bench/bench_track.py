@@ -21,6 +21,7 @@ from surgipose.render.primitives import PrimitiveRenderer
 from surgipose.synth.video import render_video
 from surgipose.table import read_csv
 from surgipose.tool import load_tool
+from surgipose.render.mesh import MeshRenderer
 from surgipose.track import TrackConfig, track_frames
 from surgipose.videoread import iter_frames
 
@@ -40,14 +41,17 @@ def main():
                     help="paper: the seed's configuration (3x3x36 coarse, SSIM+MSE Adam, <= 10 iterations per frame)")
     ap.add_argument("--joint-prior", type=float, default=None,
                     help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
+    ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
+                    help="renderer of the refinements: the exact mesh (default) or the search renderer's cones")
     a = ap.parse_args()
     torch.set_num_threads(1)
     model = load_tool(a.tool)
     renderer = PrimitiveRenderer(model, get_primitives(model))
+    fine = MeshRenderer(model) if a.fine == "mesh" else None
     cam = Camera.default()
     hdr = ["trajectory", "masks", "ADE_mm", "FDE_mm", "z_mean_mm", "pitch_deg", "yaw_deg", "jaw_deg", "within_5", "reinit", "lost",
            "fps_total", "fps_median"]
-    print(f"tool {model.name}, {a.frames} frames 640x480, init={a.init}, per-frame method={a.method}")
+    print(f"tool {model.name}, {a.frames} frames 640x480, init={a.init}, per-frame method={a.method}, fine={a.fine}")
     print(" ".join(f"{h:>12}" for h in hdr))
     with tempfile.TemporaryDirectory() as tmp:
         for traj in a.trajectories.split(","):
@@ -78,7 +82,8 @@ def main():
                 if a.init == "gt":
                     prev = (gt.T_camera_shaft[0], gt.q[0])
                 t0 = time.perf_counter()
-                summ = track_frames(renderer, model, cam, frames, lambda i: ms[i], out, cfg, initial=prev)
+                summ = track_frames(renderer, model, cam, frames, lambda i: ms[i], out, cfg, initial=prev,
+                                    fine=fine)
                 dt = time.perf_counter() - t0
                 r = evaluate(read_csv(out), gt, model=model)
                 sc = summ["status_counts"]

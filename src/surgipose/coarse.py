@@ -42,6 +42,8 @@ class CoarseConfig:
     top_k: int = 40                    # distinct candidates refined (Levenberg-Marquardt)
     lm_iters: int = 6
     final_lm_iters: int = 20           # more Levenberg-Marquardt iterations for the winner
+    fine_candidates: int = 3           # with an exact (fine) renderer: distinct best states it refines
+    fine_lm_iters: int = 15            # ... with this many Levenberg-Marquardt iterations each
     joint_search_k: int = 2            # best refined candidates whose wrist / jaws are searched again
     joint_keep: int = 3                # joint configurations per candidate refined after that search
     good_cost: float = 0.003           # a refined candidate this good ends the search early
@@ -301,8 +303,12 @@ def score(renderer, obs, K, T, q, weights: LossWeights, chunk: int = 512) -> tor
 
 
 def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np.ndarray | None = None,
-                    cfg: CoarseConfig | None = None) -> CoarseResult:
-    """Pose and joints of the tool on one frame with no prior (see the module docstring)."""
+                    cfg: CoarseConfig | None = None, fine=None) -> CoarseResult:
+    """Pose and joints of the tool on one frame with no prior (see the module docstring).
+
+    ``fine``: an exact renderer (:class:`~surgipose.render.mesh.MeshRenderer`) for the last step: the
+    ``cfg.fine_candidates`` best distinct states are refined with it and its cost picks the winner
+    (the search renderer's model error can rank a wrong basin first); the cost returned is its cost."""
     cfg = cfg or CoarseConfig()
     t0 = time.perf_counter()
     if mask.sum() < 10:
@@ -341,6 +347,7 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
         if not refined:
             raise ValueError("no valid coarse hypothesis")
         refined.sort(key=lambda b: b[2])
+        finalists = list(refined)
         # the wrist and jaws: a grid of joint values at each of the best shaft poses, scored on the
         # distal crop, the best few refined (a wrong yaw or jaw opening is a local minimum of its own)
         best = refined[0]
@@ -348,13 +355,26 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
         for T, q, _, _ in refined[: cfg.joint_search_k]:
             cand = _joint_search(renderer, model, K_j, obs_j, T, q, cfg, sw) + [_roll_flip(T, q)]
             b = _polish(renderer, model, Ks, views, cand, lm)
-            if b is not None and b[2] < best[2]:
-                best = b
+            if b is not None:
+                finalists.append(b)
+                if b[2] < best[2]:
+                    best = b
     if best is None:
         raise ValueError("no valid coarse hypothesis")
     if cfg.final_lm_iters > 0:               # the winner converges further
         b = _polish(renderer, model, Ks, views, [best[:2]], LMConfig(max_iters=cfg.final_lm_iters))
         if b is not None and b[2] <= best[2]:
+            best = b
+    if fine is not None:                     # the exact model decides among the best distinct states
+        cands = [best[:2]]
+        if cfg.mode != "paper":
+            for b in sorted(finalists, key=lambda b: b[2]):
+                if len(cands) >= cfg.fine_candidates:
+                    break
+                if all(_distinct(b[0], b[1], T, q) for T, q in cands):
+                    cands.append(b[:2])
+        b = _polish(fine, model, Ks, views, cands, LMConfig(max_iters=cfg.fine_lm_iters))
+        if b is not None:
             best = b
     Tb, qb, cost, iou = best
     return CoarseResult(Tb, qb, float(cost), float(iou), len(Ts), time.perf_counter() - t0, win)
@@ -420,6 +440,15 @@ def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: Los
     """The best ``joint_keep`` (T, q) of the joint grid at a fixed shaft pose."""
     grid, sc = _joint_grid_scores(renderer, model, K, obs, T, q, cfg, weights)
     return [(T, grid[i]) for i in torch.argsort(sc)[: cfg.joint_keep].tolist()]
+
+
+def _distinct(T1, q1, T2, q2, mm: float = 2.0, deg: float = 5.0) -> bool:
+    """Two refined states are different answers (not one basin reached twice)."""
+    from .geometry import rotation_angle
+
+    return bool(np.linalg.norm(T1[:3, 3] - T2[:3, 3]) * 1e3 > mm
+                or math.degrees(rotation_angle(T1[:3, :3], T2[:3, :3])) > deg
+                or np.degrees(np.abs(np.asarray(q1) - np.asarray(q2))).max() > deg)
 
 
 def _diverse(Ts: np.ndarray, order: np.ndarray, k: int, min_mm: float = 4.0, min_deg: float = 25.0) -> list:

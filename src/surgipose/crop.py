@@ -10,9 +10,10 @@ from .camera import Camera, crop_image, crop_valid
 from .objective import Observation
 
 
-def mask_window(mask: np.ndarray, margin: float = 1.25, min_size: float = 24.0):
-    """Square window (x0, y0, side, side) around the mask's bounding box."""
-    ys, xs = np.nonzero(mask)
+def mask_window(mask: np.ndarray, margin: float = 1.25, min_size: float = 24.0, pixels=None):
+    """Square window (x0, y0, side, side) around the mask's bounding box (``pixels``: its
+    ``np.nonzero`` when the caller has it)."""
+    ys, xs = np.nonzero(mask) if pixels is None else pixels
     if len(xs) == 0:
         raise ValueError("empty mask")
     cx, cy = 0.5 * (xs.min() + xs.max()), 0.5 * (ys.min() + ys.max())
@@ -20,14 +21,14 @@ def mask_window(mask: np.ndarray, margin: float = 1.25, min_size: float = 24.0):
     return cx - side / 2 + 0.5, cy - side / 2 + 0.5, side, side
 
 
-def distal_window(mask: np.ndarray, shaft_width_px: float | None = None, extent: float = 6.0):
+def distal_window(mask: np.ndarray, shaft_width_px: float | None = None, extent: float = 6.0, pixels=None):
     """Square window around the distal (tool-tip) end of a mask whose shaft enters from the image border.
 
     The distal end is the mask pixel farthest from where the mask touches the border (or, when it
     does not, the end of the principal axis farther from the image border).  Side = ``extent`` x the
     shaft width (estimated from the mask area / length when not given), clipped to the mask box."""
     H, W = mask.shape
-    ys, xs = np.nonzero(mask)
+    ys, xs = np.nonzero(mask) if pixels is None else pixels
     if len(xs) == 0:
         raise ValueError("empty mask")
     pts = np.stack([xs, ys], 1).astype(float)
@@ -79,7 +80,8 @@ def make_views(camera: Camera, mask: np.ndarray, image: np.ndarray | None, dista
     Ks, obs, wins = [], [], []
     if image is not None:
         image = _float_image(image)          # once for both crops
-    for win, size in ((mask_window(mask, margin=1.1), full_size), (distal_window(mask), distal_size)):
+    px = np.nonzero(mask)
+    for win, size in ((mask_window(mask, margin=1.1, pixels=px), full_size), (distal_window(mask, pixels=px), distal_size)):
         o, K, _ = make_observation(camera, mask, image, win, size, dtype)
         if parts is not None:
             x0, y0, w, h = win

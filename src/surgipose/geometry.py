@@ -96,6 +96,15 @@ def np_invert(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def np_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """u x v over the last axis, broadcasting (np.cross is slow for small arrays)."""
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
+    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
+    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    return out
+
+
 def np_skew(v) -> np.ndarray:
     """(..., 3) -> (..., 3, 3) cross-product matrices (numpy)."""
     v = np.asarray(v, dtype=float)

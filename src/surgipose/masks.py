@@ -189,7 +189,8 @@ class MaskSource:
             return arr != 0
         if self.mask_id is not None:
             return arr == self.mask_id
-        vals = np.unique(arr)
+        # the values present (a histogram for 8-bit masks: several times faster than np.unique)
+        vals = np.flatnonzero(np.bincount(arr.ravel(), minlength=256)) if arr.dtype == np.uint8 else np.unique(arr)
         nz = vals[vals != 0]
         if len(nz) <= 1:
             return arr != 0

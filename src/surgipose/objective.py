@@ -108,6 +108,7 @@ def hard_iou_of(alpha: torch.Tensor, obs: Observation) -> float:
     a = alpha > 0.5
     m = obs.mask > 0.5
     if obs.valid is not None:
-        a, m = a & obs.valid, m & obs.valid
+        v = obs.valid if obs.valid.dtype == torch.bool else obs.valid > 0.5
+        a, m = a & v, m & v
     u = (a | m).sum()
     return float((a & m).sum()) / float(u) if u > 0 else 0.0

@@ -242,6 +242,7 @@ class LMConfig:
     w_sil: float = 1.0
     w_rgb: float = 0.0
     w_parts: float = 0.5
+    w_contour: float = 0.0            # outline-to-mask distance term (renderers with ``supports_contour``)
     # sharp edges for the final fit: the soft silhouette's area grows with edge curvature x sigma^2
     # (a rounded end gains pi^2 sigma^2 / 6 px per px of radius), which the fit pays back by moving
     # the tool away -- a depth bias of ~0.9 mm at sigma 0.7 px vs ~0.2 mm at 0.35 px on 128^2 crops
@@ -294,24 +295,28 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
     q0 = lim.project(q0)
     nv = len(views)
     analytic = (getattr(renderer, "has_gauss_newton", False) and cfg.jacobian == "analytic"
-                and not (cfg.w_parts > 0 and any(o.parts is not None for _, o in views)))
+                and not (cfg.w_parts > 0 and any(o.parts is not None for _, o in views))
+                and (cfg.w_rgb == 0 or getattr(renderer, "gauss_newton_colour", True)))
 
+    contour = cfg.w_contour > 0 and getattr(renderer, "supports_contour", False)
     if analytic:
         # normal equations straight from the kernel (exact derivatives, no J in memory)
         def lm_eval(T, q, want_j):
-            JtJ, g, cost, alphas = np.zeros((9, 9)), np.zeros(9), 0.0, []
+            JtJ, g, cost, img, alphas = np.zeros((9, 9)), np.zeros(9), 0.0, 0.0, []
             for k, o in views:
                 v = o.valid.double() if o.valid is not None else torch.ones_like(o.mask)
                 npx = float(v.sum().clamp_min(1))
                 use_rgb = cfg.w_rgb > 0 and o.rgb is not None
                 tgt = (o.rgb * o.mask[..., None]).numpy() if use_rgb else None
+                extra = {"w_contour": cfg.w_contour, "terms": {}} if contour else {}
                 a, b, c, al = renderer.gauss_newton(T.numpy(), q.numpy(), k.numpy(), o.mask.numpy(), tgt, v.numpy(),
                                                     math.sqrt(cfg.w_sil / (npx * nv)),
                                                     math.sqrt(cfg.w_rgb / (3 * npx * nv)) if use_rgb else 0.0,
-                                                    want_j, cfg.render.sigma_px, cfg.render.depth_tau)
+                                                    want_j, cfg.render.sigma_px, cfg.render.depth_tau, **extra)
                 JtJ, g, cost = JtJ + a, g + b, cost + c
+                img += c - extra["terms"].get("contour", 0.0) if contour else c
                 alphas.append(torch.from_numpy(al))
-            return (JtJ, g) if want_j else None, cost, alphas
+            return (JtJ, g) if want_j else None, cost, (alphas, img)
     else:
         h = torch.tensor([cfg.steps[0]] * 3 + [cfg.steps[1]] * 2 + [cfg.steps[2]] + [cfg.steps[3]] * 3, dtype=dtype)
 
@@ -328,7 +333,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 Tp, qp = _apply(T, q, torch.diag(h))
                 J = ((resid(Tp, qp) - r) / h[:, None]).T           # (N, 9) forward differences
                 ne = ((J.T @ J).numpy(), (J.T @ r).numpy())
-            return ne, float(r @ r), [o.alpha[0] for o in outs]
+            return ne, float(r @ r), ([o.alpha[0] for o in outs], float(r @ r))
 
     if cfg.w_prior_q > 0:            # joint prior: r_p = sqrt(w) (q - q0), J_p = sqrt(w) on the joint columns
         qr = q0.numpy().copy()
@@ -348,7 +353,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
     hist, reason, it = [], "max_iters", 0
     Tc, qc = T0, q0
     with torch.no_grad():
-        ne, cost, alphas = lm_eval(Tc, qc, True)
+        ne, cost, (alphas, img_cost) = lm_eval(Tc, qc, True)
         hist.append(cost)
         for it in range(1, cfg.max_iters + 1):
             if ne is None:
@@ -368,7 +373,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 ne_n, cn, al_n = lm_eval(Tn[0], qn[0], analytic and it < cfg.max_iters)
                 if math.isfinite(cn) and cn < cost:
                     rel = (cost - cn) / max(cost, 1e-30)
-                    Tc, qc, cost, ne, alphas = Tn[0], qn[0], cn, ne_n, al_n
+                    Tc, qc, cost, ne, (alphas, img_cost) = Tn[0], qn[0], cn, ne_n, al_n
                     lam = max(lam / 3, 1e-7)
                     improved = True
                     break
@@ -387,5 +392,6 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 terms[k] = terms.get(k, 0.0) + v / nv
         terms["hard_iou"] = torch.tensor([hard_iou_of(alphas[-1], views[-1][1])])
     ok = np.array([math.isfinite(cost) and bool(torch.isfinite(Tc).all()) and float(Tc[2, 3]) > 0])
-    return RefineResult(Tc[None], qc[None], torch.tensor([cost]), terms, np.array(hist)[:, None], np.array([it]),
+    # loss: the image residual cost alone (no prior, no contour term), comparable across calls
+    return RefineResult(Tc[None], qc[None], torch.tensor([img_cost]), terms, np.array(hist)[:, None], np.array([it]),
                         [reason], ok)

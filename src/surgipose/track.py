@@ -38,6 +38,8 @@ class TrackConfig:
     use_rgb: bool = True
     method: str = "lm"                 # per-frame refinement: "lm" (Levenberg-Marquardt) or "adam"
     lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01))   # joints held where unseen
+    # with an exact (fine) renderer: then this LM on the distal crop, which gives the reported cost
+    fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=2, w_prior_q=0.01))
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
@@ -47,9 +49,14 @@ QUALITY_COLS = ["status", "loss", "iou", "iterations", "ms"]
 
 
 def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: TrackConfig | None = None,
-                 resume: bool = False, progress=None, initial=None):
+                 resume: bool = False, progress=None, initial=None, fine=None):
     """``frames``: iterable of (index, rgb or None, time_s); ``masks``: callable index -> bool mask or None.
-    Returns a summary dict; rows are appended to ``out_csv`` as they are produced."""
+    Returns a summary dict; rows are appended to ``out_csv`` as they are produced.
+
+    ``fine`` (optional), e.g. the exact-mesh renderer: every estimate (tracked, joint re-check, coarse)
+    ends with ``cfg.fine_lm`` through it on the distal crop, and its cost is the one reported and
+    compared.  The search renderer (``renderer``) keeps the wide basin of its soft edges; the fine one
+    removes its model error."""
     cfg = cfg or TrackConfig()
     out_csv = Path(out_csv)
     done, prev = set(), initial   # initial: optional (T_camera_shaft, q) to warm-start the first frame
@@ -89,7 +96,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 allow = idx - last_coarse >= cfg.recheck_every
                 jc = cfg.joint_recheck_every > 0 and idx - last_joint >= cfg.joint_recheck_every
                 status, T, q, loss, iou, nit, ran = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None,
-                                                         prev, vel, cfg, allow, stage, jc)
+                                                         prev, vel, cfg, allow, stage, jc, fine)
                 if jc or ran:
                     last_joint = idx
                 if ran:
@@ -126,10 +133,21 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
-         stage: dict | None = None, joint_check: bool = False):
+         stage: dict | None = None, joint_check: bool = False, fine=None):
     """-> (status, T, q, loss, iou, iterations, coarse_ran); adds seconds per stage to ``stage``."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
+    fine = fine if cfg.method == "lm" else None
+    views = None
+
+    def finish(T, q, it0):
+        """The last LM through the fine renderer on the distal crop -> (T, q, cost, iou, its) or None."""
+        r = refine_lm(fine, model, views[0][-1:], views[1][-1:], torch.as_tensor(T), torch.as_tensor(q), cfg.fine_lm)
+        if not r.ok[0]:
+            return None
+        return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
+                float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
+
     tracked = None
     if prev is not None:
         T_pred = prev[0].copy()
@@ -138,7 +156,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
         try:
             tc = time.perf_counter()
             needs_rgb = cfg.method != "lm" or cfg.lm.uses_rgb      # LM fits silhouettes by default
-            Ks, obs, wins = make_views(camera, mask, rgb if needs_rgb else None, cfg.crop_size, cfg.full_size)
+            views = make_views(camera, mask, rgb if needs_rgb else None, cfg.crop_size, cfg.full_size)
+            Ks, obs, wins = views
             add("crop", tc)
             to = time.perf_counter()
             if cfg.method == "lm":
@@ -150,14 +169,19 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 iou = float(res.terms["hard_iou"][0])
             else:
                 iou = hard_iou(renderer, res.T_camera_shaft[0].float(), res.q[0].float(), Ks[-1], obs[-1])
+            est = (res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(), float(res.loss[0]), iou,
+                   int(res.iterations[0])) if res.ok[0] else None
+            if est is not None and fine is not None:
+                est = finish(est[0], est[1], est[4])
             add("optimise", to)
-            if res.ok[0] and iou >= cfg.min_iou:
-                tracked = ("tracked", res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(),
-                           float(res.loss[0]), iou, int(res.iterations[0]))
+            if est is not None and est[3] >= cfg.min_iou:
+                tracked = ("tracked", *est)
                 if joint_check and cfg.method == "lm":
                     tj = time.perf_counter()
                     b = joint_recheck(renderer, model, camera, mask, wins[-1], Ks, obs, tracked[1], tracked[2],
                                       cfg.coarse)
+                    if b is not None and fine is not None:
+                        b = finish(b[0], b[1], 0)
                     add("joint_check", tj)
                     if b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou:
                         tracked = ("tracked", b[0], b[1], b[2], b[3], tracked[5])
@@ -170,14 +194,21 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             pass
     tk = time.perf_counter()
     try:
-        c = coarse_estimate(renderer, model, camera, mask, rgb, cfg.coarse)
+        c = coarse_estimate(renderer, model, camera, mask, rgb, cfg.coarse, fine=fine)
+        T, q, loss, iou = c.T_camera_shaft, c.q, c.loss, c.iou
+        if fine is not None:         # the same final step as a tracked frame: comparable costs
+            if views is None:
+                views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size)
+            b = finish(T, q, 0)
+            if b is not None:
+                T, q, loss, iou = b[:4]
     except (RefineError, ValueError):
         return (*tracked, True) if tracked is not None else ("lost", None, None, np.nan, np.nan, 0, True)
     finally:
         add("coarse", tk)
-    if tracked is not None and not c.loss < 0.8 * tracked[3]:
+    if tracked is not None and not loss < 0.8 * tracked[3]:
         return (*tracked, True)          # the suspect track still explains the frame best
-    # c.iou: hard IoU in the distal crop; a fit far worse than a track's is no re-initialisation
-    ok = c.iou >= cfg.min_iou and not c.loss > cfg.lost_factor * cfg.max_cost
+    # iou: hard IoU in the distal crop; a fit far worse than a track's is no re-initialisation
+    ok = iou >= cfg.min_iou and not loss > cfg.lost_factor * cfg.max_cost
     status = "reinitialised" if ok else "lost"
-    return status, c.T_camera_shaft, c.q, c.loss, c.iou, cfg.coarse.lm_iters, True
+    return status, T, q, loss, iou, cfg.coarse.lm_iters, True

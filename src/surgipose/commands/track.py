@@ -18,6 +18,9 @@ def register(sub):
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--resume", action="store_true", help="continue after the last complete row of OUT/kinematics.csv")
     p.add_argument("--no-overlay", action="store_true", help="skip overlay.mp4 (rendered contour, tool-tip axes, status)")
+    p.add_argument("--refine-renderer", choices=["mesh", "cones"], default="mesh",
+                   help="renderer of the final refinement of every frame: the tool's exact meshes (default) or "
+                        "the round cones fitted to them, which the search always uses (faster, less exact)")
     p.set_defaults(func=run_track)
     d = sub.add_parser("demo", help="render a short synthetic video with the built-in tool, track it, print errors")
     d.add_argument("--out", default="surgipose_demo")
@@ -26,13 +29,16 @@ def register(sub):
     d.set_defaults(func=run_demo)
 
 
-def _tracker(tool):
+def _tracker(tool, refine_renderer: str = "mesh"):
+    """-> (model, search renderer (round cones), fine renderer (exact meshes) or None)."""
     from ..render.fit import get_primitives
+    from ..render.mesh import MeshRenderer
     from ..render.primitives import PrimitiveRenderer
     from ..tool import load_tool
 
     model = load_tool(tool)
-    return model, PrimitiveRenderer(model, get_primitives(model))
+    fine = MeshRenderer(model) if refine_renderer == "mesh" else None
+    return model, PrimitiveRenderer(model, get_primitives(model)), fine
 
 
 def _undistorted_mask(cam, m):
@@ -55,7 +61,7 @@ def run_track(args):
 
         raise SurgiposeError(f"{args.camera}: camera is {cam.width}x{cam.height} but {args.video} is {info.width}x{info.height}")
     masks = MaskSource(args.masks, size=(cam.width, cam.height))
-    model, renderer = _tracker(args.tool)
+    model, renderer, fine = _tracker(args.tool, getattr(args, "refine_renderer", "mesh"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n = info.n_frames if info.n_frames > 0 else None
@@ -64,9 +70,10 @@ def run_track(args):
     summary = track_frames(renderer, model, cam.undistorted(),
                            ((i, cam.undistort_image(f), t) for i, f, t in iter_frames(args.video, 0, args.max_frames)),
                            lambda i: _undistorted_mask(cam, masks[i]),
-                           out / "kinematics.csv", resume=args.resume, progress=bar)
+                           out / "kinematics.csv", resume=args.resume, progress=bar, fine=fine)
     bar.close()
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
+                   refine_renderer=getattr(args, "refine_renderer", "mesh"),
                    seconds_tracking=time.perf_counter() - t0)
     expected = min(n, args.max_frames) if n and args.max_frames else n
     done = len(read_csv(out / "kinematics.csv")) if (out / "kinematics.csv").is_file() else 0
@@ -82,7 +89,7 @@ def run_track(args):
     if not getattr(args, "no_overlay", False):
         t1 = time.perf_counter()
         bar = tqdm(total=len(table), unit="frame", desc="overlay")
-        write_overlay(args.video, table, model, renderer, cam.undistorted(), out / "overlay.mp4", progress=bar)
+        write_overlay(args.video, table, model, fine or renderer, cam.undistorted(), out / "overlay.mp4", progress=bar)
         bar.close()
         summary["seconds_overlay"] = time.perf_counter() - t1
     tmp = out / "summary.json.tmp"
@@ -103,7 +110,7 @@ def run_demo(args):
     paths = render_video(out / "synth", model, Camera.default(), args.trajectory, n_frames=args.frames, progress=True)
     run_track(argparse.Namespace(video=str(paths["video"]), camera=str(paths["camera"]), masks=str(paths["masks"]),
                                  tool="builtin", out=str(out / "track"), max_frames=None, resume=False,
-                                 no_overlay=False))
+                                 no_overlay=False, refine_renderer="mesh"))
     try:
         from ..evaluate import evaluate
         from ..table import read_csv

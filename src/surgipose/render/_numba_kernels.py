@@ -15,7 +15,7 @@ import numba as nb
 import numpy as np
 import torch
 
-from ..geometry import np_skew
+from ..tool.model import ToolModel
 
 AMBIENT = 0.35
 N_PARTS = 4
@@ -588,36 +588,10 @@ class PosedRenderFn(torch.autograd.Function):
         keep = lambda g: None if g is None or g.numel() == 0 else g
         gA, gB, _, _ = _run_backward(ctx.state, keep(gAl), keep(gPa), keep(gRgb), keep(gDe))
         R, a_s, b_s, screws, li = ctx.geo
-        nB = gA.shape[0]
-        gT = np.zeros((nB, 4, 4))
-        gT[:, :3, :3] = np.einsum("bpi,bpj->bij", gA, a_s) + np.einsum("bpi,bpj->bij", gB, b_s)
-        gT[:, :3, 3] = gA.sum(1) + gB.sum(1)
-        ga_s = np.einsum("bji,bpj->bpi", R, gA)                          # R^T g: shaft frame
-        gb_s = np.einsum("bji,bpj->bpi", R, gB)
-        gq = np.zeros((nB, 3))
-        mom_p = _cross(a_s, ga_s) + _cross(b_s, gb_s)                     # (B, P, 3) moments about the origin
-        g_p = ga_s + gb_s
-        for i, sign, jtype, down, w, o in screws:
-            sel = down[li]
-            if not sel.any():
-                continue
-            gsum = g_p[:, sel].sum(1)
-            if jtype == "prismatic":
-                gq[:, i] += sign * (w * gsum).sum(1)
-            else:
-                mom = mom_p[:, sel].sum(1) - _cross(o, gsum)
-                gq[:, i] += sign * (w * mom).sum(1)
+        gT, gq = ToolModel.point_grads_to_state(R, np.concatenate([a_s, b_s], 1), np.concatenate([gA, gB], 1),
+                                                screws, np.concatenate([li, li]))
         t = lambda x: torch.from_numpy(x).to(ctx.dtype)
         return t(gT), t(gq), None, None, None, None, None, None, None, None, None
-
-
-def _cross(u, v):
-    """u x v over the last axis (np.cross is slow for small arrays)."""
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
-    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
-    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-    return out
 
 
 class _RenderFn(torch.autograd.Function):
@@ -652,17 +626,8 @@ def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, 
     ends = []
     for e, pl in enumerate((a_l, b_l)):
         p_s = np.einsum("pij,pj->pi", Tp[:, :3, :3], pl) + Tp[:, :3, 3]      # shaft frame
-        v = p_s @ R0.T                                                   # R0 p_s
-        ends.append(v + t0)
-        M[0, :, 3 * e:3 * e + 3, 0:3] = -np_skew(v)                        # d/d omega (left increment)
-        M[0, :, 3 * e:3 * e + 3, 3:6] = np.eye(3)
-        for i, sign, jtype, down, w, o in screws:
-            sel = down[li]
-            if jtype == "prismatic":
-                d = np.broadcast_to(w[0], p_s.shape)
-            else:
-                d = _cross(np.broadcast_to(w[0], p_s.shape), p_s - o[0])
-            M[0, sel, 3 * e:3 * e + 3, 6 + i] += sign * (d[sel] @ R0.T)
+        ends.append(p_s @ R0.T + t0)
+        M[0, :, 3 * e:3 * e + 3] = ToolModel.point_jacobians(R0, p_s, screws, li)
     A = np.ascontiguousarray(ends[0][None])
     Bv = np.ascontiguousarray(ends[1][None])
     H, W = mask.shape

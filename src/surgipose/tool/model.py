@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import trimesh
 
-from ..geometry import axis_angle_to_matrix, np_invert, rotvec_to_matrix
+from ..geometry import axis_angle_to_matrix, np_cross, np_invert, np_skew, rotvec_to_matrix
 from ..errors import SurgiposeError
 from ..joints import JOINT_NAMES, JointLimits
 
@@ -317,6 +317,44 @@ class ToolModel:
             down[s[3]] = True
             s[3] = down
         return np.stack([T[ln] for ln in links], 1), [tuple(s) for s in screws]
+
+    @staticmethod
+    def point_jacobians(R0: np.ndarray, p_s: np.ndarray, screws, li: np.ndarray) -> np.ndarray:
+        """d X / d x (N, 3, 9) of points ``p_s`` (N, 3, shaft frame) fixed to links ``li`` (N,), with
+        X = Exp(omega) R0 p_s + t0 + dt in the camera frame and x = [omega, dt, dq] (the increment of
+        :func:`surgipose.refine.refine_lm`); ``screws`` from :meth:`fk_links_jac` (one state)."""
+        v = p_s @ R0.T
+        G = np.zeros((len(p_s), 3, 9))
+        G[:, :, 0:3] = -np_skew(v)
+        G[:, :, 3:6] = np.eye(3)
+        for i, sign, jtype, down, w, o in screws:
+            sel = down[li]
+            d = np.broadcast_to(w[0], p_s.shape) if jtype == "prismatic" else \
+                np_cross(w[0], p_s - o[0])
+            G[sel, :, 6 + i] += sign * (d[sel] @ R0.T)
+        return G
+
+    @staticmethod
+    def point_grads_to_state(R: np.ndarray, p_s: np.ndarray, g: np.ndarray, screws, li: np.ndarray):
+        """Chain rule for X = R p_s + t: camera-frame gradients ``g`` (B, N, 3) of points ``p_s``
+        (B, N, 3, shaft frame) fixed to links ``li`` (N,) -> dL/dT_camera_shaft (B, 4, 4) and dL/dq (B, 3)."""
+        nB = g.shape[0]
+        gT = np.zeros((nB, 4, 4))
+        gT[:, :3, :3] = np.einsum("bpi,bpj->bij", g, p_s)
+        gT[:, :3, 3] = g.sum(1)
+        g_s = np.einsum("bji,bpj->bpi", R, g)                            # R^T g: shaft frame
+        mom_p = np_cross(p_s, g_s)                                       # moments about the origin
+        gq = np.zeros((nB, 3))
+        for i, sign, jtype, down, w, o in screws:
+            sel = down[li]
+            if not sel.any():
+                continue
+            gsum = g_s[:, sel].sum(1)
+            if jtype == "prismatic":
+                gq[:, i] += sign * (w * gsum).sum(1)
+            else:
+                gq[:, i] += sign * (w * (mom_p[:, sel].sum(1) - np_cross(o, gsum))).sum(1)
+        return gT, gq
 
     def fk_numpy(self, q) -> dict[str, np.ndarray]:
         out = self.fk(torch.as_tensor(np.asarray(q, dtype=float)))

@@ -1,0 +1,326 @@
+"""Numba CPU kernels of the exact-mesh silhouette renderer (:mod:`surgipose.render.mesh`).
+
+* Rasterisation: every triangle is filled, span by span, into a supersampled (S x S per pixel)
+  buffer whose cell centres are the sample points; pixel coverage = covered cells / S^2.  Depth,
+  part and headlight shading come from a z-buffer over the same cells when they are wanted.
+* Derivatives by edge sampling: the coverage of a pixel changes only where the outline of the
+  silhouette crosses it, by (outward normal velocity of the outline) x (outline length).  Outline
+  candidates are the mesh's contour edges -- both adjacent triangles on the same side of the
+  projected edge, or an open / non-manifold edge -- sampled every cell along their length.  A sample
+  counts where exactly one side of it (one cell away) is covered in the buffer, which removes edges
+  hidden inside the silhouette (occlusion between links, self-occlusion) without a visibility pass.
+  Each kept sample adds ds * n_out . (d proj / d X) (dX / dx) to its pixel's coverage Jacobian, with
+  dX/dx from the twist of the sample's link for each of the 9 increments x = [omega, dt, dq].
+
+Pixel centres are at integer coordinates (as in :func:`surgipose.render.primitives.pixel_rays`).
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+ZNEAR = 1e-4        # m: geometry nearer than this to the camera plane is not drawn
+
+
+@nb.njit(cache=True, inline="always")
+def _edge_coef(xa, ya, xb, yb, sgn):
+    # half-plane sgn * ((xb - xa)(y - ya) - (yb - ya)(x - xa)) >= 0 written as A x + B y + C >= 0
+    A = -sgn * (yb - ya)
+    B = sgn * (xb - xa)
+    C = -(A * xa + B * ya)
+    return A, B, C
+
+
+@nb.njit(cache=True)
+def _row_span(A0, B0, C0, A1, B1, C1, A2, B2, C2, y, lo, hi):
+    for A, B, C in ((A0, B0, C0), (A1, B1, C1), (A2, B2, C2)):
+        c = B * y + C
+        if A > 1e-12:
+            lo = max(lo, math.ceil(-c / A - 1e-9))
+        elif A < -1e-12:
+            hi = min(hi, math.floor(-c / A + 1e-9))
+        elif c < -1e-12:
+            return 1, 0
+    return lo, hi
+
+
+@nb.njit(cache=True)
+def _chunk_range(offsets, vis):
+    """Indices of the items of the visible chunks."""
+    n = 0
+    for c in range(len(vis)):
+        if vis[c]:
+            n += offsets[c + 1] - offsets[c]
+    out = np.empty(n, np.int64)
+    k = 0
+    for c in range(len(vis)):
+        if vis[c]:
+            for i in range(offsets[c], offsets[c + 1]):
+                out[k] = i
+                k += 1
+    return out
+
+
+@nb.njit(cache=True)
+def raster(uvz, faces, face_cull, chunk_faces, vis, H, W, S, full, buf, zbuf, fbuf):
+    """Fill ``buf`` (H*S, W*S) uint8 with the union of the triangles of the visible chunks; with
+    ``full`` also the nearest depth ``zbuf`` and the index of the nearest triangle ``fbuf`` per cell.
+    Triangles with ``face_cull`` set (closed, consistently wound meshes) are drawn only when they face
+    the camera: the front faces of a closed surface cover its whole silhouette."""
+    HS, WS = H * S, W * S
+    for f in _chunk_range(chunk_faces, vis):
+        i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        if uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR:
+            continue
+        x0, y0 = (uvz[i0, 0] + 0.5) * S - 0.5, (uvz[i0, 1] + 0.5) * S - 0.5
+        x1, y1 = (uvz[i1, 0] + 0.5) * S - 0.5, (uvz[i1, 1] + 0.5) * S - 0.5
+        x2, y2 = (uvz[i2, 0] + 0.5) * S - 0.5, (uvz[i2, 1] + 0.5) * S - 0.5
+        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        if abs(area) < 1e-12 or (face_cull[f] and area > 0):
+            continue
+        sgn = 1.0 if area > 0 else -1.0
+        A0, B0, C0 = _edge_coef(x1, y1, x2, y2, sgn)      # >= 0 inside; value / |area| = barycentric of v0
+        A1, B1, C1 = _edge_coef(x2, y2, x0, y0, sgn)
+        A2, B2, C2 = _edge_coef(x0, y0, x1, y1, sgn)
+        ymin = max(0, math.ceil(min(y0, y1, y2)))
+        ymax = min(HS - 1, math.floor(max(y0, y1, y2)))
+        xmin = max(0, math.ceil(min(x0, x1, x2)))
+        xmax = min(WS - 1, math.floor(max(x0, x1, x2)))
+        if ymin > ymax or xmin > xmax:
+            continue
+        if full:
+            iz0, iz1, iz2 = 1.0 / uvz[i0, 2], 1.0 / uvz[i1, 2], 1.0 / uvz[i2, 2]
+            inv = 1.0 / abs(area)
+        for y in range(ymin, ymax + 1):
+            lo, hi = _row_span(A0, B0, C0, A1, B1, C1, A2, B2, C2, y, xmin, xmax)
+            if not full:
+                for x in range(lo, hi + 1):
+                    buf[y, x] = 1
+                continue
+            for x in range(lo, hi + 1):
+                b0 = (A0 * x + B0 * y + C0) * inv
+                b1 = (A1 * x + B1 * y + C1) * inv
+                zc = 1.0 / max(b0 * iz0 + b1 * iz1 + (1.0 - b0 - b1) * iz2, 1e-12)
+                if buf[y, x] == 0 or zc < zbuf[y, x]:
+                    buf[y, x] = 1
+                    zbuf[y, x] = zc
+                    fbuf[y, x] = f
+
+
+@nb.njit(cache=True)
+def coverage(buf, H, W, S, out):
+    inv = 1.0 / (S * S)
+    for y in range(H):
+        for x in range(W):
+            c = 0
+            for j in range(S):
+                for i in range(S):
+                    c += buf[y * S + j, x * S + i]
+            out[y, x] = c * inv
+
+
+@nb.njit(cache=True, inline="always")
+def _covered(buf, u, v, S):
+    X = math.floor((u + 0.5) * S)
+    Y = math.floor((v + 0.5) * S)
+    if X < 0 or Y < 0 or Y >= buf.shape[0] or X >= buf.shape[1]:
+        return False
+    return buf[Y, X] != 0
+
+
+@nb.njit(cache=True)
+def transform(verts, vlink, Tcl, K, X, uvz):
+    """Camera-frame vertices X = R_l v + t_l (Tcl (L, 3, 4) per link) and their projections (u, v, z)."""
+    for k in range(verts.shape[0]):
+        l = vlink[k]
+        for r in range(3):
+            X[k, r] = Tcl[l, r, 0] * verts[k, 0] + Tcl[l, r, 1] * verts[k, 1] + Tcl[l, r, 2] * verts[k, 2] + Tcl[l, r, 3]
+        z = X[k, 2]
+        iz = 1.0 / z if abs(z) > 1e-12 else 1e12
+        uvz[k, 0] = (K[0, 0] * X[k, 0] + K[0, 1] * X[k, 1]) * iz + K[0, 2]
+        uvz[k, 1] = K[1, 1] * X[k, 1] * iz + K[1, 2]
+        uvz[k, 2] = z
+
+
+@nb.njit(cache=True)
+def edge_samples(uvz, X, vlink, edges, opp, chunk_edges, vis, buf, H, W, S, fx, fy, tw, pix, Js, geo):
+    """Outline samples (module docstring): for each, its pixel index y*W+x and Js (9,), the derivative
+    of that pixel's coverage w.r.t. the increment x, from the per-link twists ``tw`` (L, 9, 6):
+    dX/dx_c = omega_c x X + v_c, and geo (5,): its point u, v, outward normal and length ds.
+    Writes up to len(pix) samples and returns their number."""
+    n = 0
+    cap = pix.shape[0]
+    eps = 1.0 / S
+    for e in _chunk_range(chunk_edges, vis):
+        i, j = edges[e, 0], edges[e, 1]
+        za, zb = uvz[i, 2], uvz[j, 2]
+        if za <= ZNEAR or zb <= ZNEAR:
+            continue
+        ua, vA, ub, vB = uvz[i, 0], uvz[i, 1], uvz[j, 0], uvz[j, 1]
+        if (ua < -1 and ub < -1) or (vA < -1 and vB < -1) or (ua > W and ub > W) or (vA > H and vB > H):
+            continue
+        dx, dy = ub - ua, vB - vA
+        k1, k2 = opp[e, 0], opp[e, 1]
+        if k2 >= 0:          # manifold edge: an outline candidate only if both triangles fold to one side
+            s1 = dx * (uvz[k1, 1] - vA) - dy * (uvz[k1, 0] - ua)
+            s2 = dx * (uvz[k2, 1] - vA) - dy * (uvz[k2, 0] - ua)
+            if s1 * s2 < 0:
+                continue
+        L = math.sqrt(dx * dx + dy * dy)
+        if L < 1e-9:
+            continue
+        # the part of the segment inside the crop (+1 px), then one sample per cell of length
+        t0, t1 = 0.0, 1.0
+        for p0, d, lo, hi in ((ua, dx, -1.0, W + 0.0), (vA, dy, -1.0, H + 0.0)):
+            if abs(d) < 1e-12:
+                continue
+            a, b = (lo - p0) / d, (hi - p0) / d
+            if a > b:
+                a, b = b, a
+            t0, t1 = max(t0, a), min(t1, b)
+        if t1 <= t0:
+            continue
+        nx, ny = -dy / L, dx / L
+        m = int(math.ceil(L * (t1 - t0) * S))
+        ds = L * (t1 - t0) / m
+        l = vlink[i]
+        for k in range(m):
+            t = t0 + (t1 - t0) * (k + 0.5) / m
+            u = ua + t * dx
+            v = vA + t * dy
+            px = int(math.floor(u + 0.5))
+            py = int(math.floor(v + 0.5))
+            if px < 0 or py < 0 or px >= W or py >= H:
+                continue
+            cp = _covered(buf, u + eps * nx, v + eps * ny, S)
+            cm = _covered(buf, u - eps * nx, v - eps * ny, S)
+            if cp == cm:
+                continue
+            if n >= cap:
+                return n
+            ox, oy = (-nx, -ny) if cp else (nx, ny)       # outward normal: toward the uncovered side
+            s = t * za / ((1.0 - t) * zb + t * za)        # perspective-correct 3-D parameter
+            P0 = (1.0 - s) * X[i, 0] + s * X[j, 0]
+            P1 = (1.0 - s) * X[i, 1] + s * X[j, 1]
+            P2 = (1.0 - s) * X[i, 2] + s * X[j, 2]
+            iz = 1.0 / P2
+            w0 = ds * ox * fx * iz
+            w1 = ds * oy * fy * iz
+            w2 = -ds * (ox * fx * P0 + oy * fy * P1) * iz * iz
+            pix[n] = py * W + px
+            geo[n, 0], geo[n, 1], geo[n, 2], geo[n, 3], geo[n, 4] = u, v, ox, oy, ds
+            for c in range(9):
+                o0, o1, o2 = tw[l, c, 0], tw[l, c, 1], tw[l, c, 2]
+                d0 = o1 * P2 - o2 * P1 + tw[l, c, 3]
+                d1 = o2 * P0 - o0 * P2 + tw[l, c, 4]
+                d2 = o0 * P1 - o1 * P0 + tw[l, c, 5]
+                Js[n, c] = w0 * d0 + w1 * d1 + w2 * d2
+            n += 1
+    return n
+
+
+@nb.njit(cache=True, inline="always")
+def _bilinear(D, u, v):
+    """D and its gradient at (u, v) (pixel centres at integers), clamped to the image."""
+    H, W = D.shape
+    u = min(max(u, 0.0), W - 1.000001)
+    v = min(max(v, 0.0), H - 1.000001)
+    x0, y0 = int(u), int(v)
+    fx, fy = u - x0, v - y0
+    d00, d01, d10, d11 = D[y0, x0], D[y0, x0 + 1], D[y0 + 1, x0], D[y0 + 1, x0 + 1]
+    val = (1 - fy) * ((1 - fx) * d00 + fx * d01) + fy * ((1 - fx) * d10 + fx * d11)
+    gu = (1 - fy) * (d01 - d00) + fy * (d11 - d10)
+    gv = (1 - fx) * (d10 - d00) + fx * (d11 - d01)
+    return val, gu, gv
+
+
+@nb.njit(cache=True)
+def contour_term(n, pix, Js, geo, D, valid, w, want_j, JtJ, Jtr):
+    """Outline-to-mask distance: r_k = w sqrt(ds_k) D(p_k) at each outline sample, D the signed
+    distance to the observed mask's boundary (px, > 0 outside), with the point-to-line Jacobian
+    w sqrt(ds) (grad D . n_out) (n_out . dp/dx).  Wide basin (it sees how far, not only where).
+    Returns the cost sum r^2."""
+    W = D.shape[1]
+    cost = 0.0
+    for k in range(n):
+        p = pix[k]
+        vk = valid[p // W, p % W]
+        if vk <= 0.0:
+            continue
+        ds = geo[k, 4]
+        d, gu, gv = _bilinear(D, geo[k, 0], geo[k, 1])
+        ww = w * w * vk * ds
+        cost += ww * d * d
+        if want_j:
+            g = (gu * geo[k, 2] + gv * geo[k, 3]) / ds
+            for c in range(9):
+                jc = g * Js[k, c]
+                Jtr[c] += ww * d * jc
+                for e in range(9):
+                    JtJ[c, e] += ww * jc * g * Js[k, e]
+    return cost
+
+
+@nb.njit(cache=True)
+def gauss_newton(n, pix, Js, cov, mask, valid, w, want_j, Jpix, seen, JtJ, Jtr):
+    """Per-pixel coverage Jacobians from the samples, then the normal equations of
+    r = w * valid * (cov - mask).  Returns the cost sum r^2."""
+    H, W = cov.shape
+    cost = 0.0
+    for y in range(H):
+        for x in range(W):
+            r = w * valid[y, x] * (cov[y, x] - mask[y, x])
+            cost += r * r
+    if not want_j:
+        return cost
+    for k in range(n):
+        p = pix[k]
+        for c in range(9):
+            Jpix[p, c] += Js[k, c]
+    for k in range(n):
+        p = pix[k]
+        if seen[p]:
+            continue
+        seen[p] = 1
+        y, x = p // W, p % W
+        ww = (w * valid[y, x]) ** 2
+        r = cov[y, x] - mask[y, x]
+        for c in range(9):
+            Jtr[c] += ww * r * Jpix[p, c]
+            for d in range(9):
+                JtJ[c, d] += ww * Jpix[p, c] * Jpix[p, d]
+    return cost
+
+
+@nb.njit(cache=True)
+def sample_grads(n, pix, Js, g_alpha, gx):
+    """Backward: gx (9,) += sum over samples of g_alpha[pixel] * Js."""
+    for k in range(n):
+        g = g_alpha[pix[k]]
+        if g != 0.0:
+            for c in range(9):
+                gx[c] += g * Js[k, c]
+
+
+@nb.njit(cache=True)
+def resolve(buf, zbuf, fbuf, face_part, face_rgb, H, W, S, parts, rgb, depth):
+    """Per-pixel coverage of each part, shaded colour and mean depth of the covered cells."""
+    inv = 1.0 / (S * S)
+    for y in range(H):
+        for x in range(W):
+            zs = 0.0
+            c = 0
+            for j in range(S):
+                for i in range(S):
+                    Y, X = y * S + j, x * S + i
+                    if buf[Y, X]:
+                        f = fbuf[Y, X]
+                        parts[face_part[f], y, x] += inv
+                        for ch in range(3):
+                            rgb[y, x, ch] += inv * face_rgb[f, ch]
+                        zs += zbuf[Y, X]
+                        c += 1
+            if c > 0:
+                depth[y, x] = zs / c

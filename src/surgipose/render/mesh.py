@@ -1,0 +1,363 @@
+"""Exact-mesh renderer: the tool's own (decimated) link meshes, rasterised, with analytic derivatives.
+
+Where the round-cone model (:mod:`surgipose.render.primitives`) is an approximation fitted to the
+meshes, this backend draws the meshes themselves, each link moved rigidly by its FK transform, so
+the silhouette is the model's up to decimation (``max_faces`` per link) and supersampling.
+
+* **Coverage**: every triangle is filled into an S x S supersampled buffer per pixel (cell centres
+  are the sample points; S = 4 by default) -- a box-filtered hard silhouette, no blur and no
+  soft-edge bias.  Per-part coverage, depth and headlight-shaded colour come from a z-buffer over
+  the same cells (no gradient).
+* **Derivatives** (of the silhouette): edge sampling of the outline, see
+  :mod:`surgipose.render._mesh_kernels`.  They are exact for the box-filtered coverage up to the
+  sampling of the outline (one sample per cell of length), and visibility at occlusion boundaries is
+  resolved in the buffer.  ``render`` is a torch autograd function (gradients of ``alpha`` to
+  ``T_camera_shaft`` and ``q``); ``gauss_newton`` gives the normal equations of the silhouette
+  residuals for :func:`surgipose.refine.refine_lm` in one pass.
+
+CPU only (numba); on CUDA tensors the inputs are moved to the CPU and the outputs back.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..geometry import np_cross, np_skew
+from ..tool.model import PARTS, ToolModel
+from . import _mesh_kernels as mk
+from .base import RenderOutput, RenderSettings
+
+AMBIENT = 0.35
+
+
+@dataclass
+class MeshSet:
+    """All geometry links' meshes in one indexed set (link frames)."""
+
+    links: list[str]          # geometry links
+    verts: np.ndarray         # (V, 3) in the frame of link vlink
+    vlink: np.ndarray         # (V,) index into links
+    faces: np.ndarray         # (F, 3) vertex indices
+    face_part: np.ndarray     # (F,) index into PARTS
+    face_color: np.ndarray    # (F, 3) albedo
+    face_cull: np.ndarray     # (F,) uint8: part of a closed, consistently wound mesh (back faces need no drawing)
+    edges: np.ndarray         # (E, 2) unique edges
+    opp: np.ndarray           # (E, 2) vertex opposite the edge in its two triangles; -1 open, -2 non-manifold
+
+    chunk_faces: np.ndarray   # (C + 1,) face offsets of the spatial chunks (faces are stored chunk by chunk)
+    chunk_edges: np.ndarray   # (C + 1,) edge offsets (an edge belongs to the chunk of one of its triangles)
+    chunk_link: np.ndarray    # (C,) link index
+    chunk_center: np.ndarray  # (C, 3) bounding sphere of the chunk's vertices, link frame
+    chunk_radius: np.ndarray  # (C,)
+
+    @classmethod
+    def from_model(cls, model: ToolModel, max_faces: int | None = 6000, chunk: int = 256) -> "MeshSet":
+        """Shaft links are used as they are (quadric decimation bends long tubes by millimetres);
+        the other links are decimated to at most ``max_faces`` each (``None``: all exact).  Faces are
+        grouped into spatial chunks of at most ``chunk`` triangles, culled as a whole when their
+        bounding sphere is outside the crop (most of a long shaft is)."""
+        acc = {k: [] for k in ("verts", "vlink", "faces", "fpart", "fcol", "fcull", "edges", "opp", "cf", "ce", "cl",
+                               "cc", "cr")}
+        nv = nf = ne = 0
+        links = list(model.geometry_links)
+        for li, ln in enumerate(links):
+            m = model.link_mesh(ln, None if model.link_parts[ln] == "shaft" else max_faces).copy()
+            cull = _closed_outward(m)        # before merging: touching pieces merge into non-manifold edges
+            m.merge_vertices(merge_tex=True, merge_norm=True)
+            m.remove_unreferenced_vertices()
+            v = np.asarray(m.vertices, float)
+            f = np.asarray(m.faces, dtype=np.int64)
+            groups = _kd_split(v[f].mean(1), np.arange(len(f)), chunk)
+            f = f[np.concatenate(groups)]
+            bounds = np.cumsum([0] + [len(g) for g in groups])
+            face_chunk = np.repeat(np.arange(len(groups)), np.diff(bounds))
+            e, o, ef = _edges_with_opposites(f)
+            ec = face_chunk[ef]
+            order = np.argsort(ec, kind="stable")
+            e, o, ec = e[order], o[order], ec[order]
+            for c in range(len(groups)):
+                pts = v[np.unique(f[bounds[c]:bounds[c + 1]])]
+                ctr = 0.5 * (pts.min(0) + pts.max(0))
+                acc["cc"].append(ctr)
+                acc["cr"].append(float(np.linalg.norm(pts - ctr, axis=1).max()))
+                acc["cl"].append(li)
+                acc["cf"].append(nf + bounds[c])
+                acc["ce"].append(ne + int(np.searchsorted(ec, c)))
+            acc["verts"].append(v)
+            acc["vlink"].append(np.full(len(v), li))
+            acc["faces"].append(f + nv)
+            acc["edges"].append(e + nv)
+            acc["opp"].append(np.where(o >= 0, o + nv, o))
+            acc["fpart"].append(np.full(len(f), PARTS.index(model.link_parts[ln])))
+            acc["fcol"].append(np.broadcast_to(model.link_color(ln), (len(f), 3)))
+            acc["fcull"].append(np.full(len(f), cull, np.uint8))
+            nv, nf, ne = nv + len(v), nf + len(f), ne + len(e)
+        cat = lambda k, dt: np.ascontiguousarray(np.concatenate(acc[k]), dtype=dt)
+        return cls(links, cat("verts", np.float64), cat("vlink", np.int64), cat("faces", np.int64),
+                   cat("fpart", np.int64), cat("fcol", np.float64), cat("fcull", np.uint8), cat("edges", np.int64),
+                   cat("opp", np.int64),
+                   np.array(acc["cf"] + [nf], np.int64), np.array(acc["ce"] + [ne], np.int64),
+                   np.array(acc["cl"], np.int64), np.array(acc["cc"], np.float64), np.array(acc["cr"], np.float64))
+
+    def visible_chunks(self, Tcl: np.ndarray, K: np.ndarray, H: int, W: int) -> np.ndarray:
+        """Chunks whose bounding sphere may reach the H x W crop of intrinsics K (Tcl: (L, 3, 4) camera <- link)."""
+        T = Tcl[self.chunk_link]
+        c = np.einsum("cij,cj->ci", T[:, :, :3], self.chunk_center) + T[:, :, 3]
+        r = self.chunk_radius
+        z = c[:, 2]
+        near = z - r
+        safe = np.maximum(near, 1e-9)
+        u = K[0, 0] * c[:, 0] / np.maximum(z, 1e-9) + K[0, 2]
+        v = K[1, 1] * c[:, 1] / np.maximum(z, 1e-9) + K[1, 2]
+        rad = max(K[0, 0], K[1, 1]) * r / safe * 1.5 + 2.0          # generous image radius of the sphere
+        inside = (u + rad > -1) & (u - rad < W) & (v + rad > -1) & (v - rad < H)
+        return np.ascontiguousarray(((near <= 1e-4) & (z + r > 1e-4)) | ((near > 1e-4) & inside))
+
+
+def _closed_outward(m) -> bool:
+    """Every component closed and wound with outward normals (so back faces may be culled)."""
+    try:
+        return bool(m.is_watertight and m.is_winding_consistent and m.volume > 0)
+    except Exception:                 # noqa: BLE001 - any doubt: draw both sides
+        return False
+
+
+def _kd_split(pts: np.ndarray, idx: np.ndarray, leaf: int) -> list:
+    """Index groups of at most ``leaf`` points by recursive median splits along the widest axis."""
+    if len(idx) <= leaf:
+        return [idx]
+    p = pts[idx]
+    ax = int(np.argmax(p.max(0) - p.min(0)))
+    order = idx[np.argsort(p[:, ax], kind="stable")]
+    h = len(order) // 2
+    return _kd_split(pts, order[:h], leaf) + _kd_split(pts, order[h:], leaf)
+
+
+def _edges_with_opposites(faces: np.ndarray):
+    """Unique undirected edges of a triangle list, the opposite vertex in (up to) two triangles and
+    the index of one triangle of each edge."""
+    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    o = faces[:, [2, 0, 1]].reshape(-1)
+    e = np.sort(e, axis=1)
+    uniq, inv, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    order = np.argsort(inv, kind="stable")
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    opp = np.full((len(uniq), 2), -1, dtype=np.int64)
+    opp[:, 0] = o[order[start]]
+    two = counts >= 2
+    opp[two, 1] = o[order[start[two] + 1]]
+    opp[counts > 2, 1] = -2
+    return uniq, opp, order[start] // 3
+
+
+class MeshRenderer:
+    """Renderer backend over the tool's link meshes (see module docstring)."""
+
+    has_gauss_newton = True
+    gauss_newton_colour = False       # the normal equations cover the silhouette only
+
+    def __init__(self, model: ToolModel, meshes: MeshSet | None = None, supersample: int = 4,
+                 max_faces: int | None = 6000):
+        self.model = model
+        self.meshes = meshes or MeshSet.from_model(model, max_faces)
+        if supersample < 1:
+            raise ValueError("supersample must be >= 1")
+        self.S = int(supersample)
+        self.backend = "mesh"
+
+    # -------------------------------------------------------------- posing
+    def _pose(self, T: np.ndarray, q: np.ndarray, K: np.ndarray, H: int, W: int):
+        """One state: camera-frame vertices X (V, 3), projections uvz (V, 3) with crop intrinsics K,
+        and the per-link twists tw (L, 9, 6): dX/dx_c = omega_c x X + v_c for the increment
+        x = [omega, dt, dq] of :func:`surgipose.refine.refine_lm` (R = Exp(omega) R0, t = t0 + dt),
+        and which chunks may be seen in the H x W crop."""
+        ms = self.meshes
+        T_sl, screws = self.model.fk_links_jac(q[None], ms.links)
+        Tcl = np.ascontiguousarray((T @ T_sl[0])[:, :3, :])
+        X = np.empty((len(ms.verts), 3))
+        uvz = np.empty_like(X)
+        mk.transform(ms.verts, ms.vlink, Tcl, np.ascontiguousarray(K), X, uvz)
+        R0, t0 = T[:3, :3], T[:3, 3]
+        tw = np.zeros((len(ms.links), 9, 6))
+        eye = np.eye(3)
+        tw[:, 0:3, 0:3] = eye
+        tw[:, 0:3, 3:6] = -np_cross(eye, t0[None])
+        tw[:, 3:6, 3:6] = eye
+        for i, sign, jtype, down, w, o in screws:
+            wc = sign * (R0 @ w[0])
+            if jtype == "prismatic":
+                tw[down, 6 + i, 3:6] += wc
+            else:
+                tw[down, 6 + i, 0:3] += wc
+                tw[down, 6 + i, 3:6] += -np_cross(wc, R0 @ o[0] + t0)
+        return X, uvz, tw, ms.visible_chunks(Tcl, K, H, W)
+
+    def _raster(self, uvz, vis, H, W, full):
+        S = self.S
+        buf = np.zeros((H * S, W * S), np.uint8)
+        zbuf = np.zeros((H * S, W * S) if full else (1, 1))
+        fbuf = np.zeros((H * S, W * S) if full else (1, 1), np.int64)
+        mk.raster(uvz, self.meshes.faces, self.meshes.face_cull, self.meshes.chunk_faces, vis, H, W, S, full, buf,
+                  zbuf, fbuf)
+        cov = np.zeros((H, W))
+        mk.coverage(buf, H, W, S, cov)
+        return buf, zbuf, fbuf, cov
+
+    def _samples(self, uvz, X, tw, vis, buf, H, W, K):
+        cap = 64 * (H + W) * self.S
+        while True:
+            pix = np.empty(cap, np.int64)
+            Js = np.empty((cap, 9))
+            geo = np.empty((cap, 5))
+            n = mk.edge_samples(uvz, X, self.meshes.vlink, self.meshes.edges, self.meshes.opp, self.meshes.chunk_edges,
+                                vis, buf, H, W, self.S,
+                                float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
+            if n < cap:
+                return n, pix, Js, geo
+            cap *= 4
+
+    def _sdf(self, mask: np.ndarray) -> np.ndarray:
+        """signed_distance(mask), cached for the mask of the last few calls (an LM run reuses its crops)."""
+        key = (mask.shape, float(mask.sum()), float((mask * self._probe(mask.shape)).sum()))
+        cache = self.__dict__.setdefault("_sdf_cache", {})
+        if key not in cache:
+            if len(cache) > 8:
+                cache.clear()
+            cache[key] = signed_distance(mask)
+        return cache[key]
+
+    def _probe(self, shape):
+        """Fixed random weights: with the sum, a fingerprint of a mask."""
+        cache = self.__dict__.setdefault("_probes", {})
+        if shape not in cache:
+            cache[shape] = np.random.default_rng(0).random(shape)
+        return cache[shape]
+
+    def _face_rgb(self, X):
+        """Albedo x headlight shading (ambient + |cos| between face normal and view ray) per face."""
+        f = self.meshes.faces
+        a, b, c = X[f[:, 0]], X[f[:, 1]], X[f[:, 2]]
+        n = np.cross(b - a, c - a)
+        ctr = (a + b + c) / 3
+        cosv = np.abs((n * ctr).sum(1)) / np.maximum(np.linalg.norm(n, axis=1) * np.linalg.norm(ctr, axis=1), 1e-30)
+        return np.ascontiguousarray(self.meshes.face_color * (AMBIENT + (1 - AMBIENT) * cosv)[:, None])
+
+    # -------------------------------------------------------------- interface
+    def render(self, T_camera_shaft, q, K, size, settings: RenderSettings | None = None) -> RenderOutput:
+        s = settings or RenderSettings()
+        T = torch.as_tensor(T_camera_shaft)
+        if T.ndim == 2:
+            T = T[None]
+        B = T.shape[0]
+        q = torch.as_tensor(q, dtype=T.dtype, device=T.device).expand(B, 3)
+        K = torch.as_tensor(K, dtype=T.dtype, device=T.device)
+        K = K.expand(B, 3, 3) if K.ndim == 2 else K
+        H, W = int(size[0]), int(size[1])
+        alpha, parts, rgb, depth = _MeshRenderFn.apply(T, q, K, self, H, W, s.want_parts, s.want_rgb, s.want_depth)
+        return RenderOutput(alpha, parts if s.want_parts else None, rgb if s.want_rgb else None,
+                            depth if s.want_depth else None)
+
+    supports_contour = True
+
+    def gauss_newton(self, T0, q0, K, mask, tgt_rgb, valid, w_sil: float, w_rgb: float, want_j: bool = True,
+                     sigma_px: float = 0.0, depth_tau: float = 0.0, w_contour: float = 0.0,
+                     terms: dict | None = None):
+        """Normal equations of the silhouette residuals w_sil * valid * (alpha - mask) for ONE state
+        w.r.t. x = [omega, dt, dq] (as :meth:`PrimitiveRenderer.gauss_newton`; ``sigma_px`` and
+        ``depth_tau`` are unused), plus with ``w_contour`` > 0 the outline-to-mask distance term
+        (:func:`~surgipose.render._mesh_kernels.contour_term`, weight w_contour * w_sil per sample and
+        sqrt(px) of outline; its cost is also added to ``terms["contour"]``).
+        Returns (JtJ (9, 9), Jtr (9,), cost, alpha (H, W))."""
+        if w_rgb > 0:
+            raise ValueError("the mesh renderer's Gauss-Newton pass fits silhouettes only (w_rgb must be 0)")
+        T0 = np.asarray(T0, float).reshape(4, 4)
+        K = np.asarray(K, float).reshape(3, 3)
+        mask = np.ascontiguousarray(mask, dtype=float)
+        H, W = mask.shape
+        X, uvz, tw, vis = self._pose(T0, np.asarray(q0, float).reshape(3), K, H, W)
+        buf, _, _, cov = self._raster(uvz, vis, H, W, False)
+        JtJ, Jtr = np.zeros((9, 9)), np.zeros(9)
+        valid = np.ascontiguousarray(valid, dtype=float)
+        if want_j or w_contour > 0:
+            n, pix, Js, geo = self._samples(uvz, X, tw, vis, buf, H, W, K)
+        else:
+            n, pix, Js, geo = 0, np.zeros(1, np.int64), np.zeros((1, 9)), np.zeros((1, 5))
+        cost = mk.gauss_newton(n, pix, Js, cov, mask, valid, float(w_sil), bool(want_j), np.zeros((H * W, 9)),
+                               np.zeros(H * W, np.uint8), JtJ, Jtr)
+        if w_contour > 0:
+            cc = mk.contour_term(n, pix, Js, geo, self._sdf(mask), valid, float(w_contour * w_sil),
+                                 bool(want_j), JtJ, Jtr)
+            cost += cc
+            if terms is not None:
+                terms["contour"] = terms.get("contour", 0.0) + cc
+        return JtJ, Jtr, float(cost), cov
+
+
+def signed_distance(mask: np.ndarray) -> np.ndarray:
+    """Distance (px) from each pixel centre to the boundary of ``mask`` > 0.5: > 0 outside, < 0 inside
+    (the boundary is taken half a pixel from the centres of the pixels on either side of it)."""
+    import cv2
+
+    inside = (mask > 0.5).astype(np.uint8)
+    if not inside.any() or inside.all():
+        return np.zeros(mask.shape)
+    d_out = cv2.distanceTransform(1 - inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d_in = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.ascontiguousarray(np.where(inside > 0, 0.5 - d_in, d_out - 0.5), dtype=np.float64)
+
+
+class _MeshRenderFn(torch.autograd.Function):
+    """Batched mesh render; backward from the outline samples to T_camera_shaft (4x4) and q."""
+
+    @staticmethod
+    def forward(ctx, T, q, K, r: MeshRenderer, H, W, want_parts, want_rgb, want_depth):
+        Tn = T.detach().double().cpu().numpy()
+        qn = q.detach().double().cpu().numpy()
+        Kn = K.detach().double().cpu().numpy()
+        B = len(Tn)
+        full = want_parts or want_rgb or want_depth
+        need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
+        alpha = np.zeros((B, H, W))
+        parts = np.zeros((B, len(PARTS), H, W) if want_parts else (B, 0))
+        rgb = np.zeros((B, H, W, 3) if want_rgb else (B, 0))
+        depth = np.zeros((B, H, W) if want_depth else (B, 0))
+        saved = []
+        for b in range(B):
+            X, uvz, tw, vis = r._pose(Tn[b], qn[b], Kn[b], H, W)
+            buf, zbuf, fbuf, alpha[b] = r._raster(uvz, vis, H, W, full)
+            if full:
+                pa, rg, de = np.zeros((len(PARTS), H, W)), np.zeros((H, W, 3)), np.zeros((H, W))
+                mk.resolve(buf, zbuf, fbuf, r.meshes.face_part, r._face_rgb(X), H, W, r.S, pa, rg, de)
+                if want_parts:
+                    parts[b] = pa
+                if want_rgb:
+                    rgb[b] = rg
+                if want_depth:
+                    depth[b] = de
+            if need_grad:
+                saved.append(r._samples(uvz, X, tw, vis, buf, H, W, Kn[b]))
+        ctx.saved = saved
+        ctx.geo = (Tn[:, :3, :3], T.dtype, T.device)
+        out = lambda x: torch.from_numpy(x).to(dtype=T.dtype, device=T.device)
+        return out(alpha), out(parts), out(rgb), out(depth)
+
+    @staticmethod
+    def backward(ctx, gAl, gPa, gRgb, gDe):
+        # gradient of the increment x = [omega, dt, dq] -> T: d/dR = [g_omega / 2]_x R (the tangent
+        # component; exact for any rotation parameterisation), d/dt = g_t
+        R, dtype, device = ctx.geo
+        B = len(R)
+        gT, gq = np.zeros((B, 4, 4)), np.zeros((B, 3))
+        if gAl is not None and ctx.saved:
+            ga = gAl.detach().double().cpu().numpy().reshape(B, -1)
+            for b, (n, pix, Js, _) in enumerate(ctx.saved):
+                gx = np.zeros(9)
+                mk.sample_grads(n, pix, Js, np.ascontiguousarray(ga[b]), gx)
+                gT[b, :3, :3] = np_skew(0.5 * gx[:3]) @ R[b]
+                gT[b, :3, 3] = gx[3:6]
+                gq[b] = gx[6:9]
+        t = lambda x: torch.from_numpy(x).to(dtype=dtype, device=device)
+        return t(gT), t(gq), None, None, None, None, None, None, None

@@ -1,0 +1,252 @@
+"""Exact-mesh renderer: coverage against an independent rasteriser, edge-sampling derivatives against
+finite differences (known shapes and the articulated tool, pose and each joint), the Gauss-Newton
+pass against autograd, culling, the contour term, refinement, and bad input."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from surgipose.geometry import axis_angle_to_matrix
+from surgipose.render import _mesh_kernels as mk
+from surgipose.render.base import RenderSettings
+from surgipose.render.fit import get_primitives, mesh_mask, random_views
+from surgipose.render.mesh import MeshRenderer, MeshSet, _edges_with_opposites, signed_distance
+from surgipose.render.primitives import PrimitiveRenderer
+
+SIL = RenderSettings(want_parts=False, want_rgb=False, want_depth=False)
+
+
+@pytest.fixture(scope="module")
+def tool():
+    from surgipose.tool import builtin_lnd
+
+    return builtin_lnd()
+
+
+@pytest.fixture(scope="module")
+def mesh(tool):
+    return MeshRenderer(tool)
+
+
+def _render(r, T, q, K, size, settings=SIL):
+    return r.render(torch.as_tensor(T)[None], torch.as_tensor(q)[None], torch.as_tensor(K), (size, size), settings)
+
+
+def _shape_area(V, F, t, S, K, H, grad=False):
+    """Coverage sum of a rigid mesh translated by t, and (grad) its analytic derivative w.r.t. t."""
+    E, O, _ = _edges_with_opposites(F)
+    vl = np.zeros(len(V), np.int64)
+    Tc = np.zeros((1, 3, 4))
+    Tc[0, :, :3] = np.eye(3)
+    Tc[0, :, 3] = t
+    X, uvz = np.empty((len(V), 3)), np.empty((len(V), 3))
+    mk.transform(V, vl, Tc, K, X, uvz)
+    buf = np.zeros((H * S, H * S), np.uint8)
+    one = np.ones(1, np.uint8)
+    mk.raster(uvz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, H, H, S, False, buf,
+              np.zeros((1, 1)), np.zeros((1, 1), np.int64))
+    cov = np.zeros((H, H))
+    mk.coverage(buf, H, H, S, cov)
+    if not grad:
+        return cov.sum()
+    tw = np.zeros((1, 9, 6))
+    tw[0, 3:6, 3:6] = np.eye(3)
+    pix, Js, geo = np.empty(200000, np.int64), np.empty((200000, 9)), np.empty((200000, 5))
+    n = mk.edge_samples(uvz, X, vl, E, O, np.array([0, len(E)]), one, buf, H, H, S, K[0, 0], K[1, 1], tw, pix, Js, geo)
+    return cov.sum(), Js[:n, 3:6].sum(0)
+
+
+def test_coverage_is_the_exact_area():
+    """A finely tessellated sphere covers the area of its exact image to 0.2 % (S = 4)."""
+    m = trimesh.creation.icosphere(5, 0.005)
+    V, F = np.ascontiguousarray(m.vertices), np.ascontiguousarray(m.faces, dtype=np.int64)
+    K = np.array([[300.0, 0, 63.5], [0, 300.0, 63.5], [0, 0, 1]])
+    exact = math.pi * (300.0 * 0.005) ** 2 / (0.06 ** 2 - 0.005 ** 2)
+    assert _shape_area(V, F, np.array([0.0003, -0.0002, 0.06]), 4, K, 128) == pytest.approx(exact, rel=2e-3)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "cylinder", "box"])
+def test_outline_derivative_of_known_shapes(shape):
+    m = {"sphere": trimesh.creation.icosphere(3, 0.005), "cylinder": trimesh.creation.cylinder(0.004, 0.03, sections=32),
+         "box": trimesh.creation.box((0.01, 0.006, 0.02))}[shape]
+    m.apply_transform(trimesh.transformations.rotation_matrix(0.7, [1, 0.3, 0.2]))
+    V, F = np.ascontiguousarray(m.vertices), np.ascontiguousarray(m.faces, dtype=np.int64)
+    K = np.array([[300.0, 0, 63.5], [0, 300.0, 63.5], [0, 0, 1]])
+    t0 = np.array([0.001, -0.002, 0.06])
+    area, g = _shape_area(V, F, t0, 4, K, 128, grad=True)
+    if shape == "sphere":        # d(pi r^2 f^2 / z^2)/dz = -2 area / z (and ~0 sideways)
+        assert g[2] == pytest.approx(-2 * area / t0[2], rel=0.02)
+    for k in range(3):           # central differences of the finely supersampled coverage
+        h = np.zeros(3)
+        h[k] = 2e-5
+        fd = (_shape_area(V, F, t0 + h, 16, K, 128) - _shape_area(V, F, t0 - h, 16, K, 128)) / 4e-5
+        scale = np.abs(g).max()
+        assert abs(g[k] - fd) < 0.04 * scale, (k, g, fd)
+
+
+def test_coverage_matches_independent_rasteriser_and_cones(tool, mesh):
+    prim = PrimitiveRenderer(tool, get_primitives(tool), "numba")
+    for T, q, K in random_views(tool, 4, 96, seed=5):
+        a = _render(mesh, T, q, K, 96).alpha[0].numpy()
+        ref = mesh_mask(tool, T, q, K, 96, 96, max_faces=None, supersample=8)
+        assert ref.sum() > 300
+        # every pixel clearly inside / outside agrees; only edge pixels may differ
+        assert not (ref & (a < 0.25)).any() and not (~ref & (a > 0.75)).any()
+        assert ((a > 0.5) != ref).sum() < 0.025 * ref.sum()     # edge pixels (the reference is inclusive)
+        # the built-in tool is made of round cones: the analytic model draws the same silhouette
+        c = _render(prim, T, q, K, 96, RenderSettings(sigma_px=0.35, want_parts=False, want_rgb=False,
+                                                       want_depth=False)).alpha[0].numpy()
+        assert ((a > 0.5) & (c > 0.5)).sum() / ((a > 0.5) | (c > 0.5)).sum() > 0.985
+
+
+def test_parts_depth_rgb_and_back_face_culling(tool, mesh):
+    T, q, K = random_views(tool, 1, 80, seed=2)[0]
+    full = RenderSettings()
+    o = _render(mesh, T, q, K, 80, full)
+    np.testing.assert_allclose(o.part_alpha[0].sum(0).numpy(), o.alpha[0].numpy(), atol=1e-9)
+    inside = o.alpha[0].numpy() > 0.99
+    z = o.depth[0].numpy()[inside]
+    assert inside.sum() > 50 and np.all(z > 0.03) and np.all(z < 0.2)
+    assert float(o.rgb.max()) <= 1.0 and float(o.rgb[0][torch.as_tensor(~inside)].abs().max()) < 1.0
+    # without culling the same coverage and the same (nearest) depth
+    ms = mesh.meshes
+    nocull = MeshRenderer(tool, MeshSet(**{**ms.__dict__, "face_cull": np.zeros_like(ms.face_cull)}))
+    o2 = _render(nocull, T, q, K, 80, full)
+    assert ms.face_cull.all()                      # the built-in meshes are closed and outward
+    np.testing.assert_array_equal(o.alpha.numpy(), o2.alpha.numpy())
+    np.testing.assert_allclose(o.depth.numpy(), o2.depth.numpy(), atol=1e-12)
+
+
+def test_pose_and_joint_gradients_match_finite_differences(tool):
+    """Autograd (edge sampling) vs central differences of a smooth weighting of the coverage, for the
+    rotation increment, translation and every joint (finely supersampled FD reference)."""
+    r4, r32 = MeshRenderer(tool, supersample=4), MeshRenderer(tool, supersample=32)
+    T, q, K = random_views(tool, 1, 64, seed=11)[0]
+    q = q + np.array([0.2, 0.25, -0.1])            # jaws apart: each jaw has its own outline
+    yy, xx = np.mgrid[0:64, 0:64]
+    wimg = torch.tensor(np.sin(xx / 9.0) + np.cos(yy / 7.0) + 2.0)
+
+    def f(r, x, grad=False):
+        om = x[:3].clone().requires_grad_(grad)
+        dt = x[3:6].clone().requires_grad_(grad)
+        dq = x[6:].clone().requires_grad_(grad)
+        Tt = torch.eye(4, dtype=torch.float64).clone()
+        Tt[:3, :3] = axis_angle_to_matrix(om) @ torch.tensor(T[:3, :3])
+        Tt[:3, 3] = torch.tensor(T[:3, 3]) + dt
+        out = r.render(Tt[None], (torch.tensor(q) + dq)[None], torch.tensor(K), (64, 64), SIL)
+        val = (out.alpha[0] * wimg).sum()
+        if grad:
+            val.backward()
+            return torch.cat([om.grad, dt.grad, dq.grad]).numpy()
+        return float(val)
+
+    x0 = torch.zeros(9, dtype=torch.float64)
+    g = f(r4, x0, grad=True)
+    hs = [4e-3] * 3 + [1.5e-4] * 3 + [1.5e-2] * 3
+    for k in range(9):
+        e = torch.zeros(9, dtype=torch.float64)
+        e[k] = hs[k]
+        fd = (f(r32, x0 + e) - f(r32, x0 - e)) / (2 * hs[k])
+        assert abs(fd) > 1.0 or k in (0, 1, 2), (k, fd)
+        assert abs(g[k] - fd) < 0.08 * abs(fd) + 2.0, (k, g[k], fd)
+
+
+def test_gauss_newton_gradient_equals_autograd(tool, mesh):
+    T, q, K = random_views(tool, 1, 72, seed=4)[0]
+    rng = np.random.default_rng(0)
+    target = mesh_mask(tool, T, q + rng.normal(0, 0.05, 3), K, 72, 72, max_faces=None).astype(float)
+    valid = np.ones((72, 72))
+    JtJ, Jtr, cost, alpha = mesh.gauss_newton(T, q, K, target, None, valid, 0.1, 0.0, True)
+    Tt = torch.tensor(T).requires_grad_()
+    qt = torch.tensor(q).requires_grad_()
+    out = mesh.render(Tt[None], qt[None], torch.tensor(K), (72, 72), SIL)
+    loss = 0.5 * 0.01 * ((out.alpha[0] - torch.tensor(target)) ** 2).sum()
+    loss.backward()
+    assert cost == pytest.approx(2 * float(loss.detach()), rel=1e-9)
+    np.testing.assert_allclose(qt.grad.numpy(), Jtr[6:], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(Tt.grad[:3, 3].numpy(), Jtr[3:6], rtol=1e-6, atol=1e-9)
+    assert np.all(np.linalg.eigvalsh(JtJ) > -1e-9) and np.abs(Jtr).max() > 0
+
+
+def test_contour_term_and_signed_distance(tool, mesh):
+    m = np.zeros((20, 20))
+    m[5:15, 5:15] = 1
+    d = signed_distance(m)
+    assert d[10, 10] < -4 and d[10, 0] == pytest.approx(4.5) and d[10, 14] == pytest.approx(-0.5)
+    T, q, K = random_views(tool, 1, 72, seed=4)[0]
+    target = mesh_mask(tool, T, q, K, 72, 72, max_faces=None).astype(float)
+    Tp = T.copy()
+    Tp[:3, 3] += T[:3, :3] @ np.array([0.0015, 0.0, 0.0])        # 1.5 mm across the shaft
+    terms = {}
+    a = mesh.gauss_newton(Tp, q, K, target, None, np.ones((72, 72)), 0.1, 0.0, True, w_contour=1.0, terms=terms)
+    b = mesh.gauss_newton(Tp, q, K, target, None, np.ones((72, 72)), 0.1, 0.0, True)
+    assert terms["contour"] > 0 and a[2] == pytest.approx(b[2] + terms["contour"])
+    # its Gauss-Newton step points back toward the true pose
+    dx = -np.linalg.solve(a[0] + 1e-9 * np.eye(9), a[1])
+    assert dx[3:6] @ (T[:3, 3] - Tp[:3, 3]) > 0
+
+
+def test_refine_lm_with_the_mesh_recovers_pose(tool, mesh):
+    from surgipose.objective import Observation
+    from surgipose.refine import LMConfig, refine_lm
+
+    T, q, K = random_views(tool, 1, 96, seed=7)[0]
+    target = torch.tensor(mesh_mask(tool, T, q, K, 96, 96, max_faces=None, supersample=8).astype(float))
+    T0 = T.copy()
+    T0[:3, :3] = axis_angle_to_matrix(torch.tensor([0.02, -0.015, 0.01])).numpy() @ T[:3, :3]
+    T0[:3, 3] += np.array([0.0006, -0.0004, 0.001])
+    q0 = q + np.radians([2.0, -2.0, 2.0])
+    obs = Observation(target, None, torch.ones(96, 96))
+    res = refine_lm(mesh, tool, torch.tensor(K), obs, torch.tensor(T0), torch.tensor(q0), LMConfig(max_iters=20))
+    Te = res.T_camera_shaft[0].numpy()
+    assert res.ok[0] and res.loss[0] < res.history[0, 0]
+    assert np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 2.5e-4
+    assert math.degrees(math.acos(np.clip(Te[:3, 2] @ T[:3, 2], -1, 1))) < 0.5
+
+
+def test_behind_the_camera_and_off_crop_render_nothing(tool, mesh):
+    T, q, K = random_views(tool, 1, 48, seed=1)[0]
+    Tb = T.copy()
+    Tb[2, 3] = -abs(T[2, 3])
+    o = _render(mesh, Tb, q, K, 48, RenderSettings())
+    assert float(o.alpha.abs().sum()) == 0 and torch.isfinite(o.depth).all()
+    JtJ, Jtr, cost, alpha = mesh.gauss_newton(Tb, q, K, np.ones((48, 48)), None, np.ones((48, 48)), 1.0, 0.0, True)
+    assert np.isfinite(cost) and not alpha.any() and not JtJ.any()
+    Tf = T.copy()
+    Tf[:3, 3] += np.array([1.0, 0.0, 0.0])         # a metre to the side
+    assert float(_render(mesh, Tf, q, K, 48).alpha.sum()) == 0
+    with pytest.raises(ValueError, match="silhouettes only"):
+        mesh.gauss_newton(T, q, K, np.ones((48, 48)), np.ones((48, 48, 3)), np.ones((48, 48)), 1.0, 1.0, True)
+
+
+def test_dvrk_lnd_mesh_matches_mujoco():
+    """The exact-mesh model of the real dvrk_model LND draws MuJoCo's silhouette (where the fitted
+    round cones reach only ~0.9 IoU at the wrist)."""
+    from conftest import LND_2026, need_shared
+    from surgipose.camera import Camera
+    from surgipose.crop import distal_window, make_observation
+    from surgipose.synth.scene import SynthScene
+    from surgipose.tool import load_tool
+
+    model = load_tool(str(need_shared(LND_2026)))
+    r = MeshRenderer(model)
+    cam = Camera.default()
+    rng = np.random.default_rng(3)
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from bench_refine import random_state
+
+    with SynthScene(model, cam) as sc:
+        for _ in range(3):
+            T, q = random_state(model, cam, rng)
+            m = sc.render(T, q).mask
+            obs, K, _ = make_observation(cam, m, None, distal_window(m), 128, torch.float64)
+            v = obs.valid.numpy() > 0.5                      # the window may reach past the image border
+            a = (_render(r, T, q, K, 128).alpha[0].numpy() > 0.5) & v
+            mm = (obs.mask.numpy() > 0.5) & v
+            assert (a & mm).sum() / (a | mm).sum() > 0.985
