@@ -353,7 +353,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
     hist, reason, it = [], "max_iters", 0
     Tc, qc = T0, q0
     with torch.no_grad():
-        ne, cost, (alphas, img_cost) = lm_eval(Tc, qc, True)
+        ne, cost, (alphas, img_cost) = lm_eval(Tc, qc, cfg.max_iters > 0)     # max_iters 0: the cost alone
         hist.append(cost)
         for it in range(1, cfg.max_iters + 1):
             if ne is None:

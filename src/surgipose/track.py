@@ -9,7 +9,7 @@ after the last complete row.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,8 +38,17 @@ class TrackConfig:
     use_rgb: bool = True
     method: str = "lm"                 # per-frame refinement: "lm" (Levenberg-Marquardt) or "adam"
     lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01))   # joints held where unseen
-    # with an exact (fine) renderer: then this LM on the distal crop, which gives the reported cost
+    # with an exact (fine) renderer, how each frame is refined ("auto": "hybrid" when the search model
+    # matches the exact one to ``agreement_min`` silhouette IoU, as the built-in tool's cones do, else "exact"):
+    #   hybrid: ``lm`` through the search renderer (its soft edges: a wide basin), then ``fine_lm``
+    #           through the fine one on the distal crop;
+    #   exact:  ``exact_lm`` through the fine renderer on both crops (a search model with model error
+    #           would pull every frame toward its own biased optimum).
+    # The last fine LM gives the reported and compared cost (joint re-checks and re-initialisations end with it too).
+    fine_mode: str = "auto"
+    agreement_min: float = 0.97
     fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=2, w_prior_q=0.01))
+    exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=4, w_prior_q=0.01))
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
@@ -54,10 +63,19 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     Returns a summary dict; rows are appended to ``out_csv`` as they are produced.
 
     ``fine`` (optional), e.g. the exact-mesh renderer: every estimate (tracked, joint re-check, coarse)
-    ends with ``cfg.fine_lm`` through it on the distal crop, and its cost is the one reported and
-    compared.  The search renderer (``renderer``) keeps the wide basin of its soft edges; the fine one
-    removes its model error."""
+    ends with an LM through it, and its cost is the one reported and compared (``TrackConfig.fine_mode``).
+    The search renderer (``renderer``) scores hypotheses and, where it is exact enough, gives the
+    per-frame LM the wide basin of its soft edges."""
     cfg = cfg or TrackConfig()
+    mode = None
+    if fine is not None and cfg.method == "lm":
+        mode = cfg.fine_mode
+        if mode == "auto":
+            from .render.mesh import silhouette_agreement
+
+            mode = "hybrid" if silhouette_agreement(renderer, fine, model) >= cfg.agreement_min else "exact"
+        if mode not in ("hybrid", "exact"):
+            raise ValueError(f"unknown fine_mode '{cfg.fine_mode}' (auto | hybrid | exact)")
     out_csv = Path(out_csv)
     done, prev = set(), initial   # initial: optional (T_camera_shaft, q) to warm-start the first frame
     if resume and out_csv.is_file():
@@ -73,6 +91,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     stage = {k: 0.0 for k in ("decode", "mask", "crop", "optimise", "joint_check", "coarse", "write")}
     vel = None
     prev_ok = None       # frame index of ``prev``
+    search = None        # "exact" mode: the search model's own state at prev_ok
     last_coarse = last_joint = -10**9
     it = iter(frames)
     try:
@@ -91,12 +110,14 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             row = {"frame": idx, "time_s": t_s}
             if m is None or m.sum() < cfg.min_mask_px:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
-                vel = None
+                vel = search = None
             else:
                 allow = idx - last_coarse >= cfg.recheck_every
                 jc = cfg.joint_recheck_every > 0 and idx - last_joint >= cfg.joint_recheck_every
-                status, T, q, loss, iou, nit, ran = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None,
-                                                         prev, vel, cfg, allow, stage, jc, fine)
+                consecutive = prev is not None and prev_ok == idx - 1
+                status, T, q, loss, iou, nit, ran, search = _one(
+                    renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg, allow, stage, jc, fine,
+                    mode, search if consecutive else None)
                 if jc or ran:
                     last_joint = idx
                 if ran:
@@ -125,7 +146,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     finally:
         writer.close()
     n = int(sum(stats.values()))
-    return {"frames": n, "status_counts": stats,
+    return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
@@ -133,26 +154,30 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
-         stage: dict | None = None, joint_check: bool = False, fine=None):
-    """-> (status, T, q, loss, iou, iterations, coarse_ran); adds seconds per stage to ``stage``."""
+         stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None):
+    """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
+    ``mode``: how ``fine`` is used ("hybrid" | "exact", see :class:`TrackConfig`); None: not at all.
+    ``search``: in "exact" mode, the search model's own fit of the previous frame (or None)."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
-    fine = fine if cfg.method == "lm" else None
+    fine = fine if mode is not None else None
     views = None
 
     def finish(T, q, it0):
-        """The last LM through the fine renderer on the distal crop -> (T, q, cost, iou, its) or None."""
-        r = refine_lm(fine, model, views[0][-1:], views[1][-1:], torch.as_tensor(T), torch.as_tensor(q), cfg.fine_lm)
+        """The last LM through the fine renderer -> (T, q, cost, iou, its) or None."""
+        k, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
+        r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.as_tensor(T), torch.as_tensor(q), lm)
         if not r.ok[0]:
             return None
         return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
                 float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
 
     tracked = None
+    search_out = None
     if prev is not None:
         T_pred = prev[0].copy()
-        if vel is not None:      # constant-velocity prediction of the translation
-            T_pred[:3, 3] = vel[0][:3, 3] + (vel[0][:3, 3] - vel[1][:3, 3])
+        step = np.zeros(3) if vel is None else vel[0][:3, 3] - vel[1][:3, 3]
+        T_pred[:3, 3] += step    # constant-velocity prediction of the translation
         try:
             tc = time.perf_counter()
             needs_rgb = cfg.method != "lm" or cfg.lm.uses_rgb      # LM fits silhouettes by default
@@ -160,7 +185,10 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             Ks, obs, wins = views
             add("crop", tc)
             to = time.perf_counter()
-            if cfg.method == "lm":
+            if mode == "exact":
+                T0, q0, search_out = _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg)
+                res = refine_lm(fine, model, Ks, obs, torch.tensor(T0), torch.tensor(q0), cfg.exact_lm)
+            elif cfg.method == "lm":
                 res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(prev[1]), cfg.lm)
             else:
                 res = refine(renderer, model, Ks, obs, torch.tensor(T_pred, dtype=torch.float32)[None],
@@ -171,7 +199,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 iou = hard_iou(renderer, res.T_camera_shaft[0].float(), res.q[0].float(), Ks[-1], obs[-1])
             est = (res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(), float(res.loss[0]), iou,
                    int(res.iterations[0])) if res.ok[0] else None
-            if est is not None and fine is not None:
+            if est is not None and mode == "hybrid":
                 est = finish(est[0], est[1], est[4])
             add("optimise", to)
             if est is not None and est[3] >= cfg.min_iou:
@@ -185,11 +213,12 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     add("joint_check", tj)
                     if b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou:
                         tracked = ("tracked", b[0], b[1], b[2], b[3], tracked[5])
+                        search_out = None            # the search state no longer matches
                 # a suspect fit is re-checked with the coarse estimator at most every recheck_every
                 # frames; a far worse one (lost_factor x max_cost) always is
                 if (cfg.method != "lm" or tracked[3] <= cfg.max_cost
                         or (not allow_recheck and tracked[3] <= cfg.lost_factor * cfg.max_cost)):
-                    return (*tracked, False)
+                    return (*tracked, False, search_out)
         except (RefineError, ValueError):
             pass
     tk = time.perf_counter()
@@ -203,12 +232,39 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             if b is not None:
                 T, q, loss, iou = b[:4]
     except (RefineError, ValueError):
-        return (*tracked, True) if tracked is not None else ("lost", None, None, np.nan, np.nan, 0, True)
+        return (*tracked, True, None) if tracked is not None else ("lost", None, None, np.nan, np.nan, 0, True, None)
     finally:
         add("coarse", tk)
     if tracked is not None and not loss < 0.8 * tracked[3]:
-        return (*tracked, True)          # the suspect track still explains the frame best
+        return (*tracked, True, search_out)      # the suspect track still explains the frame best
     # iou: hard IoU in the distal crop; a fit far worse than a track's is no re-initialisation
     ok = iou >= cfg.min_iou and not loss > cfg.lost_factor * cfg.max_cost
     status = "reinitialised" if ok else "lost"
-    return status, T, q, loss, iou, cfg.coarse.lm_iters, True
+    return status, T, q, loss, iou, cfg.coarse.lm_iters, True, None
+
+
+def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg: TrackConfig):
+    """Start of the "exact" mode's LM -> (T, q, search state of this frame or None).
+
+    The search renderer's LM runs from its own previous fit (``search``), so its frame-to-frame
+    change is motion, not the offset of its model error; applied in the tool frame to the previous
+    exact state it is one candidate start, the constant-velocity prediction the other, and the fine
+    renderer's cost picks.  Without a previous search fit only the prediction is used (and the search
+    fit of this frame is made from it)."""
+    if search is not None:
+        S0, qs0 = search[0].copy(), search[1]
+        S0[:3, 3] += step
+    else:
+        S0, qs0 = T_pred, prev[1]
+    r = refine_lm(renderer, model, Ks, obs, torch.tensor(S0), torch.tensor(qs0), cfg.lm)
+    if not r.ok[0]:
+        return T_pred, prev[1], None
+    S1, qs1 = r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy()
+    if search is None:
+        return T_pred, prev[1], (S1, qs1)
+    cands = [(T_pred, prev[1]), (prev[0] @ np.linalg.inv(search[0]) @ S1, prev[1] + (qs1 - search[1]))]
+    cost0 = replace(cfg.exact_lm, max_iters=0)
+    costs = [float(refine_lm(fine, model, Ks, obs, torch.tensor(T), torch.tensor(q), cost0).history[0, 0])
+             for T, q in cands]
+    T, q = cands[int(np.argmin(costs))]
+    return T, q, (S1, qs1)

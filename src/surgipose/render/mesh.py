@@ -167,6 +167,30 @@ class MeshRenderer:
             raise ValueError("supersample must be >= 1")
         self.S = int(supersample)
         self.backend = "mesh"
+        if meshes is None:
+            self._cull_open_links()
+
+    def _cull_open_links(self, n_views: int = 16, size: int = 96, tol_px: float = 0.05):
+        """Back-face culling for the links that are not closed surfaces but whose silhouette it does not
+        change (CAD meshes with outward normals and small openings, e.g. the dvrk_model wrist and
+        jaws), checked on ``n_views`` random close views; it halves their rasterisation."""
+        from .fit import random_views
+
+        ms = self.meshes
+        face_link = ms.chunk_link[np.repeat(np.arange(len(ms.chunk_link)), np.diff(ms.chunk_faces))]
+        st = RenderSettings(want_parts=False, want_rgb=False, want_depth=False)
+        views = None
+        for li in range(len(ms.links)):
+            sel = face_link == li
+            if not sel.any() or ms.face_cull[sel].all():
+                continue
+            views = views or [(torch.tensor(T)[None], torch.tensor(q)[None], torch.tensor(K))
+                              for T, q, K in random_views(self.model, n_views, size, seed=1)]
+            base = [self.render(T, q, K, (size, size), st).alpha for T, q, K in views]
+            ms.face_cull[sel] = 1
+            if any(float((self.render(T, q, K, (size, size), st).alpha - a).abs().sum()) > tol_px
+                   for (T, q, K), a in zip(views, base)):
+                ms.face_cull[sel] = 0
 
     # -------------------------------------------------------------- posing
     def _pose(self, T: np.ndarray, q: np.ndarray, K: np.ndarray, H: int, W: int):
@@ -294,6 +318,21 @@ class MeshRenderer:
             if terms is not None:
                 terms["contour"] = terms.get("contour", 0.0) + cc
         return JtJ, Jtr, float(cost), cov
+
+
+def silhouette_agreement(a, b, model: ToolModel, n: int = 8, size: int = 96, seed: int = 0) -> float:
+    """Mean hard-silhouette IoU of two renderers of ``model`` over ``n`` random close views: how well
+    a search model (round cones) stands in for the exact one (1.0 for the built-in tool)."""
+    from .fit import random_views
+
+    st = RenderSettings(sigma_px=0.35, want_parts=False, want_rgb=False, want_depth=False)
+    ious = []
+    for T, q, K in random_views(model, n, size, seed):
+        x = [r.render(torch.tensor(T)[None], torch.tensor(q)[None], torch.tensor(K), (size, size), st).alpha[0] > 0.5
+             for r in (a, b)]
+        u = float((x[0] | x[1]).sum())
+        ious.append(float((x[0] & x[1]).sum()) / u if u > 0 else 1.0)
+    return float(np.mean(ious))
 
 
 def signed_distance(mask: np.ndarray) -> np.ndarray:
