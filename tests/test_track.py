@@ -163,3 +163,35 @@ def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_to
         assert 0 < len(k) < 20 and "truncated" in out_txt
         assert all(x in ("tracked", "reinitialised") for x in k.extras["status"])
         assert np.isfinite(k.T_camera_tooltip).all()
+
+
+@pytest.mark.parametrize("mode", ["hybrid", "exact"])
+def test_track_with_the_exact_mesh_both_modes(tmp_path, builtin_tool, video, mode):
+    """The exact-mesh renderer ends every frame; both ways of using it track the clip to a fraction
+    of a millimetre, and "auto" picks hybrid for the built-in tool (its cones are exact)."""
+    from surgipose.evaluate import evaluate
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.mesh import MeshRenderer, silhouette_agreement
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import KinematicsTable, read_csv
+    from surgipose.track import TrackConfig, track_frames
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt = read_csv(paths["gt"])
+    ms = MaskSource(paths["masks"])
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    fine = MeshRenderer(builtin_tool)
+    assert silhouette_agreement(r, fine, builtin_tool) > TrackConfig().agreement_min
+    n = 12
+    summ = track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, n), lambda i: ms[i], tmp_path / "k.csv",
+                        TrackConfig(fine_mode=mode), initial=(gt.T_camera_shaft[0], gt.q[0]), fine=fine)
+    assert summ["refine_mode"] == mode and summ["status_counts"]["tracked"] >= n - 1
+    sub = KinematicsTable(gt.frame[:n], gt.time_s[:n], gt.T_camera_shaft[:n], gt.q[:n], gt.T_camera_tooltip[:n],
+                          {k: v[:n] for k, v in gt.extras.items()})
+    res = evaluate(read_csv(tmp_path / "k.csv"), sub, model=builtin_tool)
+    assert res["ade_mm"] < 0.6 and res["wrist_pitch_mae_deg"] < 2.0
+    with pytest.raises(ValueError, match="fine_mode"):
+        track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 1), lambda i: ms[i], tmp_path / "x.csv",
+                     TrackConfig(fine_mode="bogus"), fine=fine)

@@ -48,7 +48,7 @@ class TrackConfig:
     fine_mode: str = "auto"
     agreement_min: float = 0.97
     fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=2, w_prior_q=0.01))
-    exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=4, w_prior_q=0.01))
+    exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01))
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
@@ -264,7 +264,7 @@ def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg
         return T_pred, prev[1], (S1, qs1)
     cands = [(T_pred, prev[1]), (prev[0] @ np.linalg.inv(search[0]) @ S1, prev[1] + (qs1 - search[1]))]
     cost0 = replace(cfg.exact_lm, max_iters=0)
-    costs = [float(refine_lm(fine, model, Ks, obs, torch.tensor(T), torch.tensor(q), cost0).history[0, 0])
-             for T, q in cands]
+    costs = [float(refine_lm(fine, model, Ks[-1:], obs[-1:], torch.tensor(T), torch.tensor(q), cost0).history[0, 0])
+             for T, q in cands]          # judged on the distal crop (the wrist and jaws: where they differ)
     T, q = cands[int(np.argmin(costs))]
     return T, q, (S1, qs1)

@@ -33,17 +33,15 @@ def _edge_coef(xa, ya, xb, yb, sgn):
     return A, B, C
 
 
-@nb.njit(cache=True)
-def _row_span(A0, B0, C0, A1, B1, C1, A2, B2, C2, y, lo, hi):
-    for A, B, C in ((A0, B0, C0), (A1, B1, C1), (A2, B2, C2)):
-        c = B * y + C
-        if A > 1e-12:
-            lo = max(lo, math.ceil(-c / A - 1e-9))
-        elif A < -1e-12:
-            hi = min(hi, math.floor(-c / A + 1e-9))
-        elif c < -1e-12:
-            return 1, 0
-    return lo, hi
+@nb.njit(cache=True, inline="always")
+def _bound(A, B, C):
+    """Half-plane A x + B y + C >= 0 as a bound on x in each row: (kind, slope, intercept) with
+    kind 1: x >= slope y + intercept, -1: x <= ..., 0: no bound on x (then the row test is B y + C >= 0)."""
+    if A > 1e-12:
+        return 1, -B / A, -C / A
+    if A < -1e-12:
+        return -1, -B / A, -C / A
+    return 0, B, C
 
 
 @nb.njit(cache=True)
@@ -90,14 +88,27 @@ def raster(uvz, faces, face_cull, chunk_faces, vis, H, W, S, full, buf, zbuf, fb
         xmax = min(WS - 1, math.floor(max(x0, x1, x2)))
         if ymin > ymax or xmin > xmax:
             continue
+        # per-row x bounds from the three edges without divisions in the row loop
+        k0, s0, c0 = _bound(A0, B0, C0)
+        k1, s1, c1 = _bound(A1, B1, C1)
+        k2, s2, c2 = _bound(A2, B2, C2)
         if full:
             iz0, iz1, iz2 = 1.0 / uvz[i0, 2], 1.0 / uvz[i1, 2], 1.0 / uvz[i2, 2]
             inv = 1.0 / abs(area)
         for y in range(ymin, ymax + 1):
-            lo, hi = _row_span(A0, B0, C0, A1, B1, C1, A2, B2, C2, y, xmin, xmax)
+            lo, hi = xmin, xmax
+            empty = False
+            for kk, sl, ic in ((k0, s0, c0), (k1, s1, c1), (k2, s2, c2)):
+                if kk == 1:
+                    lo = max(lo, math.ceil(sl * y + ic - 1e-9))
+                elif kk == -1:
+                    hi = min(hi, math.floor(sl * y + ic + 1e-9))
+                elif sl * y + ic < -1e-12:
+                    empty = True
+            if empty or lo > hi:
+                continue
             if not full:
-                for x in range(lo, hi + 1):
-                    buf[y, x] = 1
+                buf[y, lo:hi + 1] = 1
                 continue
             for x in range(lo, hi + 1):
                 b0 = (A0 * x + B0 * y + C0) * inv

@@ -278,6 +278,18 @@ class ToolModel:
         with the joint axis w and a point o on it in the shaft frame, so that a point p fixed to a
         downstream link moves as dp/dq_i = sign * w x (p - o) (revolute) or sign * w (prismatic)."""
         q = np.asarray(q, dtype=np.float64)
+        memo = (q.tobytes(), q.shape, tuple(links))
+        last = self._cache.get("fk_links_jac_last")
+        if last is not None and last[0] == memo:       # the same state again (one render per crop)
+            return last[1]
+        out = self._fk_links_jac(q, links)
+        out[0].flags.writeable = False                  # shared with the next identical call
+        for sc in out[1]:
+            sc[4].flags.writeable = sc[5].flags.writeable = sc[3].flags.writeable = False
+        self._cache["fk_links_jac_last"] = (memo, out)
+        return out
+
+    def _fk_links_jac(self, q: np.ndarray, links: list[str]):
         B = q.shape[0]
         key = ("np_consts",)
         if key not in self._cache:
