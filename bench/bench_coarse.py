@@ -13,6 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_refine import errors, random_state, setup  # noqa: E402
 from surgipose.coarse import CoarseConfig, coarse_estimate  # noqa: E402
+from surgipose.render.mesh import MeshRenderer  # noqa: E402
 from surgipose.synth.scene import SynthScene  # noqa: E402
 
 
@@ -23,15 +24,18 @@ def main():
     ap.add_argument("--mode", default="fast", choices=["fast", "paper"])
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--verbose", action="store_true", help="one line per frame")
+    ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
+                    help="the exact-mesh renderer picks among the best distinct states (default) or not")
     a = ap.parse_args()
     model, r, cam = setup(a.tool)
+    fine = MeshRenderer(model) if a.fine == "mesh" else None
     rng = np.random.default_rng(a.seed)
     rows, secs = [], []
     with SynthScene(model, cam) as sc:
         for _ in range(a.frames):
             Tg, qg = random_state(model, cam, rng)
             fr = sc.render(Tg, qg)
-            res = coarse_estimate(r, model, cam, fr.mask, fr.rgb, CoarseConfig(mode=a.mode))
+            res = coarse_estimate(r, model, cam, fr.mask, fr.rgb, CoarseConfig(mode=a.mode), fine=fine)
             rows.append(errors(model, res.T_camera_shaft, res.q, Tg, qg))
             secs.append(res.seconds)
             if a.verbose:
@@ -40,7 +44,7 @@ def main():
                       + f", loss {res.loss:.5f}, iou {res.iou:.3f}, {res.seconds:.1f} s", flush=True)
     ok = [e["tip_mm"] < 5 and e["shaft_deg"] < 5 for e in rows]
     med = {k: float(np.median([abs(e[k]) for e in rows])) for k in rows[0]}
-    print(f"tool {model.name}, mode {a.mode}, {a.frames} random first frames (640x480, clean mask + RGB)")
+    print(f"tool {model.name}, mode {a.mode}, fine {a.fine}, {a.frames} random first frames (640x480, clean mask + RGB)")
     print(f"right basin (tip < 5 mm and shaft < 5 deg): {sum(ok)}/{len(ok)} = {100 * np.mean(ok):.0f} %")
     print("median errors: " + ", ".join(f"{k} {v:.2f}" for k, v in med.items()))
     print(f"seconds per frame: median {np.median(secs):.1f}, max {np.max(secs):.1f}")

@@ -29,6 +29,7 @@ from surgipose.geometry import rotvec_to_matrix
 from surgipose.joints import q_model_to_dvrk
 from surgipose.refine import LMConfig, refine_lm
 from surgipose.render.fit import get_primitives
+from surgipose.render.mesh import MeshRenderer
 from surgipose.render.primitives import PrimitiveRenderer
 from surgipose.tool import load_tool
 
@@ -76,12 +77,16 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--tool", default=str(ROOT.parents[1] / "tool_models/dvrk_lnd/main2026_tip006/lnd_006_ee.urdf"))
     ap.add_argument("--out", default="/tmp/surgipose_ucsd")
+    ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
+                    help="final refinement and silhouette through the exact meshes (default) or the round cones")
     a = ap.parse_args()
     if not ROOT.is_dir():
         raise SystemExit(f"{ROOT}: not available")
     torch.set_num_threads(1)
     model = load_tool(a.tool)
     renderer = PrimitiveRenderer(model, get_primitives(model))
+    fine = MeshRenderer(model) if a.fine == "mesh" else None
+    final = fine or renderer
     dh = json.loads((ROOT / "LND.json").read_text())["DH_params"]
     cam = Camera(K_B, 640, 480)
     rows = list(csv.DictReader(open(ROOT / "derived/index_consistency_evaluation.csv")))
@@ -89,7 +94,7 @@ def main():
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     ours, peers, bases, tiles = [], [], [], []
-    print(f"tool {model.name}; intrinsics B; {len(rows)} real frames")
+    print(f"tool {model.name}; intrinsics B; {len(rows)} real frames; final refinement: {a.fine}")
     print(f"{'sample':>6} {'IoU':>6} {'pitch_err':>9} {'yaw_err':>8} {'jaw_err':>8} {'peer_mm':>8} {'peer_deg':>8} {'s':>5}")
     stats = []
     for r in rows:
@@ -98,14 +103,14 @@ def main():
         import time
 
         t0 = time.perf_counter()
-        c = coarse_estimate(renderer, model, cam, mask, rgb, CoarseConfig())
+        c = coarse_estimate(renderer, model, cam, mask, rgb, CoarseConfig(), fine=fine)
         Ks, obs, _ = make_views(cam, mask, rgb, 128, 96)
-        res = refine_lm(renderer, model, Ks, obs, torch.tensor(c.T_camera_shaft), torch.tensor(c.q), LMConfig(max_iters=10))
+        res = refine_lm(final, model, Ks, obs, torch.tensor(c.T_camera_shaft), torch.tensor(c.q), LMConfig(max_iters=10))
         dt = time.perf_counter() - t0
         T = res.T_camera_shaft[0].numpy()
         q = res.q[0].numpy()
         with torch.no_grad():
-            al = renderer.render(torch.tensor(T)[None], torch.tensor(q)[None], torch.tensor(K_B), (480, 640)).alpha[0].numpy()
+            al = final.render(torch.tensor(T)[None], torch.tensor(q)[None], torch.tensor(K_B), (480, 640)).alpha[0].numpy()
         sil = al > 0.5
         iou = (sil & mask).sum() / max(1, (sil | mask).sum())
         d = q_model_to_dvrk(q)

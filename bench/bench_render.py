@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 from surgipose.render.fit import get_primitives, random_views
+from surgipose.render.mesh import MeshRenderer
 from surgipose.render.base import RenderSettings
 from surgipose.render.primitives import PrimitiveRenderer
 from surgipose.tool import load_tool
@@ -72,6 +73,30 @@ def main():
 
             print(f"{backend:<8} 324 hypotheses at 64², forward only, {name}: "
                   f"{timeit(batch, max(3, a.reps // 5)):.1f} ms")
+    # the exact-mesh backend: one Gauss-Newton pass (render + normal equations, what an LM iteration
+    # costs), autograd forward+backward of the silhouette, and forward only
+    mesh = MeshRenderer(model)
+    print(f"mesh: {len(mesh.meshes.faces)} triangles, supersampling {mesh.S}x{mesh.S}")
+    print(f"{'backend':<8} {'crop':>5} {'GN pass ms':>11} {'fwd+bwd ms':>11} {'fwd ms':>8}")
+    sil = RenderSettings(want_rgb=False, want_parts=False, want_depth=False)
+    for S in (64, 96, 128, 192):
+        T, q, K = random_views(model, 1, S, seed=0)[0]
+        tgt = (np.random.default_rng(0).random((S, S)) > 0.5).astype(float)
+        valid = np.ones((S, S))
+        Tt = torch.tensor(T)[None].requires_grad_()
+        qt = torch.tensor(q)[None].requires_grad_()
+        Kt = torch.tensor(K)
+
+        def fb():
+            o = mesh.render(Tt, qt, Kt, (S, S), sil)
+            ((o.alpha - torch.tensor(tgt)) ** 2).mean().backward()
+
+        def fo():
+            with torch.no_grad():
+                mesh.render(Tt, qt, Kt, (S, S), sil)
+
+        gn = timeit(lambda: mesh.gauss_newton(T, q, K, tgt, None, valid, 0.01, 0.0, True), a.reps)
+        print(f"{'mesh':<8} {S:>4}² {gn:>11.2f} {timeit(fb, a.reps):>11.2f} {timeit(fo, a.reps):>8.2f}")
 
 if __name__ == "__main__":
     main()

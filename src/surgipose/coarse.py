@@ -308,7 +308,8 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
 
     ``fine``: an exact renderer (:class:`~surgipose.render.mesh.MeshRenderer`) for the last step: the
     ``cfg.fine_candidates`` best distinct states are refined with it and its cost picks the winner
-    (the search renderer's model error can rank a wrong basin first); the cost returned is its cost."""
+    (the search renderer's model error can rank a wrong basin first), then the wrist / jaw grid is
+    scored with it at the winner's shaft pose; the cost returned is its cost."""
     cfg = cfg or CoarseConfig()
     t0 = time.perf_counter()
     if mask.sum() < 10:
@@ -376,6 +377,12 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
         b = _polish(fine, model, Ks, views, cands, LMConfig(max_iters=cfg.fine_lm_iters))
         if b is not None:
             best = b
+        if cfg.mode != "paper":      # the wrist / jaw grid again, scored by the exact model
+            T, q = best[:2]
+            cand = _joint_search(fine, model, K_j, obs_j, T, q, cfg, sw) + [_roll_flip(T, q)]
+            b = _polish(fine, model, Ks, views, cand, LMConfig(max_iters=cfg.fine_lm_iters))
+            if b is not None and b[2] < best[2]:
+                best = b
     Tb, qb, cost, iou = best
     return CoarseResult(Tb, qb, float(cost), float(iou), len(Ts), time.perf_counter() - t0, win)
 

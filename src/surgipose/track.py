@@ -31,7 +31,10 @@ class TrackConfig:
     max_cost: float = 0.003            # fit cost above which the frame is suspect (a wrong basin fits the
                                        # silhouette but not the details): the coarse estimator is tried
     recheck_every: int = 15            # ... at most this often, and its answer kept only if it fits better
-    lost_factor: float = 4.0           # a cost above lost_factor x max_cost is re-checked on every frame
+    lost_factor: float = 4.0           # a cost above lost_factor x max_cost is re-checked on every frame;
+                                       # a re-initialisation costing more than that, or more than
+                                       # lost_factor x the recent tracked frames' median cost, is "lost"
+    recent_floor: float = 5e-4         # ... that median taken as at least this
     joint_recheck_every: int = 5       # frames between wrist / jaw searches at the tracked pose (0: never)
     joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
     min_mask_px: int = 30
@@ -92,6 +95,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     vel = None
     prev_ok = None       # frame index of ``prev``
     search = None        # "exact" mode: the search model's own state at prev_ok
+    recent = []          # costs of the last tracked frames (what this video's fits usually cost)
     last_coarse = last_joint = -10**9
     it = iter(frames)
     try:
@@ -117,7 +121,10 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 consecutive = prev is not None and prev_ok == idx - 1
                 status, T, q, loss, iou, nit, ran, search = _one(
                     renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg, allow, stage, jc, fine,
-                    mode, search if consecutive else None)
+                    mode, search if consecutive else None,
+                    max(float(np.median(recent)), cfg.recent_floor) if recent else None)
+                if status == "tracked":
+                    recent = (recent + [loss])[-15:]
                 if jc or ran:
                     last_joint = idx
                 if ran:
@@ -154,10 +161,12 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
-         stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None):
+         stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
+         usual_cost: float | None = None):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``mode``: how ``fine`` is used ("hybrid" | "exact", see :class:`TrackConfig`); None: not at all.
-    ``search``: in "exact" mode, the search model's own fit of the previous frame (or None)."""
+    ``search``: in "exact" mode, the search model's own fit of the previous frame (or None).
+    ``usual_cost``: what recent tracked frames cost (a re-initialisation far above it is "lost")."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -239,6 +248,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
         return (*tracked, True, search_out)      # the suspect track still explains the frame best
     # iou: hard IoU in the distal crop; a fit far worse than a track's is no re-initialisation
     ok = iou >= cfg.min_iou and not loss > cfg.lost_factor * cfg.max_cost
+    if usual_cost is not None and loss > cfg.lost_factor * usual_cost:
+        ok = False                       # far worse than this video's fits: not the tool (or not its mask)
     status = "reinitialised" if ok else "lost"
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, None
 
