@@ -50,7 +50,7 @@ class TrackConfig:
     # The last fine LM gives the reported and compared cost (joint re-checks and re-initialisations end with it too).
     fine_mode: str = "auto"
     agreement_min: float = 0.97
-    fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=2, w_prior_q=0.01))
+    fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=1, w_prior_q=0.01))
     exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01))
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
