@@ -251,7 +251,15 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     if usual_cost is not None and loss > cfg.lost_factor * usual_cost:
         ok = False                       # far worse than this video's fits: not the tool (or not its mask)
     status = "reinitialised" if ok else "lost"
-    return status, T, q, loss, iou, cfg.coarse.lm_iters, True, None
+    search_new = None
+    if ok and mode == "exact":           # the search model's own fit here, so that the next frame has its motion
+        try:
+            r = refine_lm(renderer, model, views[0], views[1], torch.tensor(T), torch.tensor(q), cfg.lm)
+            if r.ok[0]:
+                search_new = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
+        except (RefineError, ValueError):
+            pass
+    return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
 
 
 def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg: TrackConfig):
