@@ -196,20 +196,21 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             to = time.perf_counter()
             if mode == "exact":
                 T0, q0, search_out = _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg)
-                res = refine_lm(fine, model, Ks, obs, torch.tensor(T0), torch.tensor(q0), cfg.exact_lm)
-            elif cfg.method == "lm":
-                res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(prev[1]), cfg.lm)
+                est = finish(T0, q0, 0)
             else:
-                res = refine(renderer, model, Ks, obs, torch.tensor(T_pred, dtype=torch.float32)[None],
-                             torch.tensor(prev[1], dtype=torch.float32)[None], cfg.refine)
-            if "hard_iou" in res.terms:      # LM reports it from its final render
-                iou = float(res.terms["hard_iou"][0])
-            else:
-                iou = hard_iou(renderer, res.T_camera_shaft[0].float(), res.q[0].float(), Ks[-1], obs[-1])
-            est = (res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(), float(res.loss[0]), iou,
-                   int(res.iterations[0])) if res.ok[0] else None
-            if est is not None and mode == "hybrid":
-                est = finish(est[0], est[1], est[4])
+                if cfg.method == "lm":
+                    res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(prev[1]), cfg.lm)
+                else:
+                    res = refine(renderer, model, Ks, obs, torch.tensor(T_pred, dtype=torch.float32)[None],
+                                 torch.tensor(prev[1], dtype=torch.float32)[None], cfg.refine)
+                if "hard_iou" in res.terms:      # LM reports it from its final render
+                    iou = float(res.terms["hard_iou"][0])
+                else:
+                    iou = hard_iou(renderer, res.T_camera_shaft[0].float(), res.q[0].float(), Ks[-1], obs[-1])
+                est = (res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(), float(res.loss[0]), iou,
+                       int(res.iterations[0])) if res.ok[0] else None
+                if est is not None and mode == "hybrid":
+                    est = finish(est[0], est[1], est[4])
             add("optimise", to)
             if est is not None and est[3] >= cfg.min_iou:
                 tracked = ("tracked", *est)

@@ -61,7 +61,7 @@ def run_track(args):
 
         raise SurgiposeError(f"{args.camera}: camera is {cam.width}x{cam.height} but {args.video} is {info.width}x{info.height}")
     masks = MaskSource(args.masks, size=(cam.width, cam.height))
-    model, renderer, fine = _tracker(args.tool, getattr(args, "refine_renderer", "mesh"))
+    model, renderer, fine = _tracker(args.tool, args.refine_renderer)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n = info.n_frames if info.n_frames > 0 else None
@@ -73,7 +73,7 @@ def run_track(args):
                            out / "kinematics.csv", resume=args.resume, progress=bar, fine=fine)
     bar.close()
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
-                   refine_renderer=getattr(args, "refine_renderer", "mesh"),
+                   refine_renderer=args.refine_renderer,
                    seconds_tracking=time.perf_counter() - t0)
     expected = min(n, args.max_frames) if n and args.max_frames else n
     done = len(read_csv(out / "kinematics.csv")) if (out / "kinematics.csv").is_file() else 0

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..geometry import np_cross, np_skew
+from ..geometry import np_skew
 from ..tool.model import PARTS, ToolModel
 from . import _mesh_kernels as mk
 from .base import RenderOutput, RenderSettings
@@ -204,19 +204,7 @@ class MeshRenderer:
         X = np.empty((len(ms.verts), 3))
         uvz = np.empty_like(X)
         mk.transform(ms.verts, ms.vlink, Tcl, np.ascontiguousarray(K), X, uvz)
-        R0, t0 = T[:3, :3], T[:3, 3]
-        tw = np.zeros((len(ms.links), 9, 6))
-        eye = np.eye(3)
-        tw[:, 0:3, 0:3] = eye
-        tw[:, 0:3, 3:6] = -np_cross(eye, t0[None])
-        tw[:, 3:6, 3:6] = eye
-        for i, sign, jtype, down, w, o in screws:
-            wc = sign * (R0 @ w[0])
-            if jtype == "prismatic":
-                tw[down, 6 + i, 3:6] += wc
-            else:
-                tw[down, 6 + i, 0:3] += wc
-                tw[down, 6 + i, 3:6] += -np_cross(wc, R0 @ o[0] + t0)
+        tw = ToolModel.increment_twists(T[:3, :3], T[:3, 3], screws, len(ms.links))
         return X, uvz, tw, ms.visible_chunks(Tcl, K, H, W)
 
     def _raster(self, uvz, vis, H, W, full):
@@ -242,23 +230,6 @@ class MeshRenderer:
             if n < cap:
                 return n, pix, Js, geo
             cap *= 4
-
-    def _sdf(self, mask: np.ndarray) -> np.ndarray:
-        """signed_distance(mask), cached for the mask of the last few calls (an LM run reuses its crops)."""
-        key = (mask.shape, float(mask.sum()), float((mask * self._probe(mask.shape)).sum()))
-        cache = self.__dict__.setdefault("_sdf_cache", {})
-        if key not in cache:
-            if len(cache) > 8:
-                cache.clear()
-            cache[key] = signed_distance(mask)
-        return cache[key]
-
-    def _probe(self, shape):
-        """Fixed random weights: with the sum, a fingerprint of a mask."""
-        cache = self.__dict__.setdefault("_probes", {})
-        if shape not in cache:
-            cache[shape] = np.random.default_rng(0).random(shape)
-        return cache[shape]
 
     def _face_rgb(self, X):
         """Albedo x headlight shading (ambient + |cos| between face normal and view ray) per face."""
@@ -312,7 +283,7 @@ class MeshRenderer:
         cost = mk.gauss_newton(n, pix, Js, cov, mask, valid, float(w_sil), bool(want_j), np.zeros((H * W, 9)),
                                np.zeros(H * W, np.uint8), JtJ, Jtr)
         if w_contour > 0:
-            cc = mk.contour_term(n, pix, Js, geo, self._sdf(mask), valid, float(w_contour * w_sil),
+            cc = mk.contour_term(n, pix, Js, geo, signed_distance(mask), valid, float(w_contour * w_sil),
                                  bool(want_j), JtJ, Jtr)
             cost += cc
             if terms is not None:

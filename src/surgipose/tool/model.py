@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import trimesh
 
-from ..geometry import axis_angle_to_matrix, np_cross, np_invert, np_skew, rotvec_to_matrix
+from ..geometry import axis_angle_to_matrix, np_cross, np_invert, rotvec_to_matrix
 from ..errors import SurgiposeError
 from ..joints import JOINT_NAMES, JointLimits
 
@@ -331,20 +331,32 @@ class ToolModel:
         return np.stack([T[ln] for ln in links], 1), [tuple(s) for s in screws]
 
     @staticmethod
-    def point_jacobians(R0: np.ndarray, p_s: np.ndarray, screws, li: np.ndarray) -> np.ndarray:
-        """d X / d x (N, 3, 9) of points ``p_s`` (N, 3, shaft frame) fixed to links ``li`` (N,), with
-        X = Exp(omega) R0 p_s + t0 + dt in the camera frame and x = [omega, dt, dq] (the increment of
-        :func:`surgipose.refine.refine_lm`); ``screws`` from :meth:`fk_links_jac` (one state)."""
-        v = p_s @ R0.T
-        G = np.zeros((len(p_s), 3, 9))
-        G[:, :, 0:3] = -np_skew(v)
-        G[:, :, 3:6] = np.eye(3)
+    def increment_twists(R0: np.ndarray, t0: np.ndarray, screws, n_links: int) -> np.ndarray:
+        """Per-link twists (L, 9, 6) = [omega_c, v_c] of the increment x = [omega, dt, dq] of
+        :func:`surgipose.refine.refine_lm` (R = Exp(omega) R0, t = t0 + dt, q = q0 + dq): a camera-frame
+        point X fixed to link l moves as dX/dx_c = omega_c x X + v_c.  ``screws`` from
+        :meth:`fk_links_jac` (one state)."""
+        tw = np.zeros((n_links, 9, 6))
+        eye = np.eye(3)
+        tw[:, 0:3, 0:3] = eye
+        tw[:, 0:3, 3:6] = -np_cross(eye, t0[None])          # omega x (X - t0): R turns, t stays
+        tw[:, 3:6, 3:6] = eye
         for i, sign, jtype, down, w, o in screws:
-            sel = down[li]
-            d = np.broadcast_to(w[0], p_s.shape) if jtype == "prismatic" else \
-                np_cross(w[0], p_s - o[0])
-            G[sel, :, 6 + i] += sign * (d[sel] @ R0.T)
-        return G
+            wc = sign * (R0 @ w[0])
+            if jtype == "prismatic":
+                tw[down, 6 + i, 3:6] += wc
+            else:
+                tw[down, 6 + i, 0:3] += wc
+                tw[down, 6 + i, 3:6] -= np_cross(wc, R0 @ o[0] + t0)
+        return tw
+
+    @staticmethod
+    def point_jacobians(R0: np.ndarray, p_s: np.ndarray, screws, li: np.ndarray) -> np.ndarray:
+        """d X / d x (N, 3, 9) of points ``p_s`` (N, 3, shaft frame) fixed to links ``li`` (N,), from
+        :meth:`increment_twists` (with X = R0 p_s, the translation playing no part)."""
+        tw = ToolModel.increment_twists(R0, np.zeros(3), screws, int(li.max()) + 1)[li]    # (N, 9, 6)
+        X = p_s @ R0.T
+        return np.swapaxes(np_cross(tw[..., :3], X[:, None, :]) + tw[..., 3:], 1, 2)
 
     @staticmethod
     def point_grads_to_state(R: np.ndarray, p_s: np.ndarray, g: np.ndarray, screws, li: np.ndarray):
