@@ -31,17 +31,49 @@ def _frames(model, cam, n, seed):
     return out
 
 
-def test_shaft_axis_from_mask_edges(setup):
-    from surgipose.coarse import shaft_from_mask
+def test_mask_line_of_a_border_clipped_band():
+    """A straight band entering through the bottom border at 45 deg: the principal axis of its
+    pixels leans toward the border (the clipped wedge); the edge line must not."""
+    import cv2
+    from surgipose.coarse import mask_geometry
+
+    H, W = 480, 640
+    m = np.zeros((H, W), np.uint8)
+    d = np.array([1.0, -1.0]) / math.sqrt(2)          # toward the tip (up and right)
+    n = np.array([-d[1], d[0]])
+    p0, p1 = np.array([100.0, 560.0]), np.array([330.0, 330.0])
+    poly = np.array([p0 + 45 * n, p1 + 45 * n, p1 - 45 * n, p0 - 45 * n]).round().astype(np.int32)
+    cv2.fillPoly(m, [poly], 1)
+    far, ax, width, c = mask_geometry(m > 0)
+    assert math.degrees(math.acos(np.clip(ax @ d, -1, 1))) < 0.5
+    assert abs((c - p1) @ n) < 1.5                    # on the centre line
+    assert abs(width - 90) < 3                        # measured across the band, not along the border
+    assert np.linalg.norm(far - p1) < 70
+
+
+def test_line_hypotheses_lie_on_the_shaft_line_and_cover_the_truth(setup):
+    from surgipose.coarse import CoarseConfig, line_hypotheses, mask_geometry
 
     model, _, cam = setup
-    errs = []
+    cfg = CoarseConfig()
+    near = []
     for Tg, qg, fr in _frames(model, cam, 6, seed=3):
-        sh = shaft_from_mask(fr.mask, cam, model.shaft_radius)
-        if sh is not None:
-            errs.append(math.degrees(math.acos(np.clip(sh[1] @ Tg[:3, 2], -1, 1))))
-    assert len(errs) >= 4
-    assert np.median(errs) < 8.0, errs          # a sign or geometry bug gives tens of degrees
+        Ts, qs = line_hypotheses(model, cam, fr.mask, cfg)
+        assert len(Ts) > 1000 and model.spec.limits.contains(qs).all()
+        # every shaft axis lies in the plane back-projected from the mask's shaft line
+        _, ax, _, c = mask_geometry(fr.mask)
+        Kinv = np.linalg.inv(cam.K)
+        nrm = np.cross(Kinv @ np.r_[c, 1.0], Kinv @ np.r_[c + 50 * ax, 1.0])
+        nrm /= np.linalg.norm(nrm)
+        assert np.abs(Ts[:, :3, 2] @ nrm).max() < 1e-9
+        assert np.abs(Ts[:, :3, 3] @ nrm).max() < 1e-9
+        assert (Ts[:, 2, 3] > 0).all()
+        tips = np.einsum("bij,bj->bi", Ts[:, :3, :3], model.fk_numpy(qs)["tooltip"][:, :3, 3]) + Ts[:, :3, 3]
+        tip_g = (Tg @ model.fk_numpy(qg)["tooltip"])[:3, 3]
+        shaft = np.degrees(np.arccos(np.clip(Ts[:, :3, 2] @ Tg[:3, 2], -1, 1)))
+        near.append(float(np.min(np.linalg.norm(tips - tip_g, axis=1) * 1e3 + shaft)))
+    # measured: 2.7-9.2 (mm + deg) but for a steep, short shaft stub whose straightest edges are the wrist's
+    assert sum(x < 10 for x in near) >= 5, near
 
 
 def test_coarse_single_frame(setup):
@@ -70,4 +102,4 @@ def test_coarse_basin_rate(setup):
         res = coarse_estimate(r, model, cam, fr.mask, fr.rgb, CoarseConfig())
         e = errors(model, res.T_camera_shaft, res.q, Tg, qg)
         ok += e["tip_mm"] < 5 and e["shaft_deg"] < 5
-    assert ok >= 0.75 * len(frames), ok          # measured: 18/20 and 32/40 on the bench (seeds 100, 7)
+    assert ok >= 0.75 * len(frames), ok          # measured: 19/20 on the bench (seed 100)

@@ -285,3 +285,57 @@ def test_lm_joint_prior_holds_joints(tool):
 
 def tool_renderer(tool):
     return PrimitiveRenderer(tool, get_primitives(tool), "numba")
+
+
+def test_batched_gauss_newton_matches_one_state_at_a_time(tool):
+    """PrimitiveRenderer.gauss_newton_batch: row b is gauss_newton of state b (the per-state Jacobian
+    blocks of the batch must not mix states)."""
+    r = PrimitiveRenderer(tool, get_primitives(tool), "numba")
+    T, q, K = _views(tool, 3, 40, seed=5)
+    T, q, K = T.numpy(), q.numpy(), K[0].numpy()
+    mask = np.zeros((40, 40))
+    mask[10:30, 12:26] = 1.0
+    valid = np.ones((40, 40))
+    JtJ, Jtr, cost, alpha = r.gauss_newton_batch(T, q, K, mask, None, valid, 0.1, 0.0)
+    assert JtJ.shape == (3, 9, 9) and Jtr.shape == (3, 9) and cost.shape == (3,)
+    for b in range(3):
+        a1, g1, c1, al1 = r.gauss_newton(T[b], q[b], K, mask, None, valid, 0.1, 0.0)
+        np.testing.assert_allclose(JtJ[b], a1, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(Jtr[b], g1, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(cost[b], c1, rtol=1e-12)
+        np.testing.assert_allclose(alpha[b], al1, atol=1e-12)
+    assert np.abs(JtJ[0] - JtJ[1]).max() > 1e-6 * np.abs(JtJ[0]).max()     # the states differ
+
+
+def test_batched_lm_refines_each_hypothesis_on_its_own(tool):
+    """refine_lm_batch: near starts converge; a start behind the camera is reported (inf), not
+    refined; each hypothesis ends where it ends when refined alone."""
+    from surgipose.crop import make_views
+    from surgipose.geometry import rotvec_to_matrix
+    from surgipose.refine import LMConfig, refine_lm_batch
+
+    cam, Tgt, qgt = _scene(tool)
+    mask = mesh_mask(tool, Tgt, qgt, cam.K, cam.height, cam.width, max_faces=None)
+    Ks, obs, _ = make_views(cam, mask, None, 128, 96)
+    rng = np.random.default_rng(2)
+    T0, q0 = [], []
+    for _ in range(3):
+        T = Tgt.copy()
+        T[:3, :3] = rotvec_to_matrix(rng.normal(size=3) * 0.03) @ T[:3, :3]
+        T[:3, 3] += rng.normal(size=3) * 7e-4
+        T0.append(T)
+        q0.append(qgt + rng.normal(size=3) * 0.05)
+    behind = Tgt.copy()
+    behind[2, 3] = -0.05
+    T0, q0 = np.array(T0 + [behind]), np.array(q0 + [qgt])
+    r = tool_renderer(tool)
+    cfg = LMConfig(max_iters=15)
+    T, q, cost = refine_lm_batch(r, tool, Ks, obs, T0, q0, cfg)
+    tip = lambda T_, q_: (T_ @ tool.fk_numpy(q_)["tooltip"])[:3, 3]
+    for b in range(3):
+        assert np.linalg.norm(tip(T[b], q[b]) - tip(Tgt, qgt)) < 3e-4
+        assert np.linalg.norm(tip(T0[b], q0[b]) - tip(Tgt, qgt)) > 5e-4      # they did move
+    assert np.isinf(cost[3]) and np.allclose(T[3], behind)
+    T1, q1, c1 = refine_lm_batch(r, tool, Ks, obs, T0[1:2], q0[1:2], cfg)
+    np.testing.assert_allclose(T1[0], T[1], atol=1e-9)
+    np.testing.assert_allclose(c1[0], cost[1], rtol=1e-9)

@@ -5,16 +5,18 @@ Two strategies behind one function, :func:`coarse_estimate`:
 * ``"paper"`` -- the seed's search: centre of the mask, a 3 x 3 grid of positions parallel to the
   image plane around it, 36 rotations about the camera z axis in [0, 2 pi); every hypothesis is
   refined (batched) and the lowest pixel-averaged loss wins.
-* ``"fast"`` (default) -- mask geometry first: the 3-D shaft axis from the shaft's two silhouette
-  edges, and (always) depth from the shaft's known diameter and the mask's width with the in-plane
-  direction from the mask's principal axis (+-12 deg), then hypotheses over shaft inclination x roll
-  x wrist pitch/yaw x jaw; all are scored forward-only (silhouette) and Levenberg-Marquardt refines
-  the distinct best until one fits well; a wrist/jaw grid and the 180-degree roll twin are tried at
-  the best poses, and the winner gets a final polish.
+* ``"fast"`` (default) -- mask geometry first: the shaft's image line from its two silhouette edges
+  near its entry into the image, and its depth from the shaft's known diameter and its width there.
+  Hypotheses put the shaft axis in the plane back-projected from that line (inclination x depth x
+  roll x wrist pitch / yaw x jaw) and slide each along its axis until its tool tip meets the mask's
+  distal end (:func:`line_hypotheses`).  All are scored forward-only on the silhouette; the best few
+  of every shaft-direction / depth cell are refined together (batched Levenberg-Marquardt, small
+  crops), the distinct best of those at full resolution; a wrist / jaw grid and the 180-degree roll
+  twin are tried at the best poses, and the winner gets a final polish (with an exact renderer
+  ``fine``, it decides among the best distinct states).
 """
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -27,7 +29,7 @@ from .crop import make_observation, make_views
 from .geometry import rotvec_to_matrix
 from .joints import q_dvrk_to_model, q_model_to_dvrk
 from .objective import LossWeights, loss_terms, total_loss
-from .refine import LMConfig, RefineConfig, refine, refine_lm
+from .refine import LMConfig, RefineConfig, refine, refine_lm, refine_lm_batch
 from .render.base import RenderSettings
 
 
@@ -39,7 +41,13 @@ class CoarseConfig:
     joint_size: int = 64               # distal crop on which the wrist / jaw grid is scored
     refine_size: int = 128
     full_size: int = 96
-    top_k: int = 40                    # distinct candidates refined (Levenberg-Marquardt)
+    top_k: int = 40                    # distinct candidates refined (Levenberg-Marquardt) without a batched kernel
+    score_window: str = "full"         # crop the hypotheses are scored on: "full" (whole mask) or "distal"
+    batch_n: int = 72                  # hypotheses refined together (batched Levenberg-Marquardt), 0: off
+    batch_per_cell: int = 4            # ... the best of each shaft-direction / depth cell (_stratified)
+    batch_iters: int = 6
+    batch_size: int = 48               # crop size (both crops) of the batched refinement
+    polish_k: int = 4                  # distinct best of the batch refined at full resolution
     lm_iters: int = 6
     final_lm_iters: int = 20           # more Levenberg-Marquardt iterations for the winner
     fine_candidates: int = 3           # with an exact (fine) renderer: distinct best states it refines
@@ -47,14 +55,12 @@ class CoarseConfig:
     joint_search_k: int = 2            # best refined candidates whose wrist / jaws are searched again
     joint_keep: int = 3                # joint configurations per candidate refined after that search
     good_cost: float = 0.003           # a refined candidate this good ends the search early
-    inclinations_deg: tuple = (15.0, 35.0, 55.0, 75.0)
-    depth_factors: tuple = (0.7, 0.85, 1.0, 1.15, 1.3)
-    direction_offsets_deg: tuple = (-12.0, 0.0, 12.0)   # about the mask's principal axis, in the image
     n_roll: int = 12
-    wrist_deg: tuple = (-45.0, 0.0, 45.0)
-    jaw_deg: float = 15.0
-    jaw_open_deg: tuple = (10.0, 45.0, 75.0)     # jaw openings tried in the shaft-edge hypotheses
-    axis_scan_mm: tuple = (-20.0, 6.0, 2.0)      # shaft-edge hypotheses: wrist position along the axis (from, to, step)
+    line_depth_factors: tuple = (0.85, 1.0, 1.15)      # shaft-line hypotheses (line_hypotheses)
+    line_incl_deg: tuple = (-15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0)
+    line_pitch_deg: tuple = (-60.0, -30.0, 0.0, 30.0, 60.0)
+    line_yaw_deg: tuple = (-60.0, -30.0, 0.0, 30.0, 60.0)
+    line_jaw_deg: tuple = (10.0, 50.0)
     grid_pitch_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_yaw_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_jaw_deg: tuple = (0.0, 20.0, 40.0, 60.0, 80.0)
@@ -74,8 +80,12 @@ class CoarseResult:
 
 
 def mask_geometry(mask: np.ndarray, with_band: bool = False):
-    """(distal end px, unit image direction toward the tip, shaft width px, mask centre[, centre of
-    the band where the width was measured])."""
+    """(distal end px, unit image direction toward the tip, shaft width px, a point on the shaft's
+    image line[, the point where the width was measured]).
+
+    The line is the shaft's centre line from its two silhouette edges near its entry into the image
+    when they are found, else the principal axis of the mask's half nearest its entry (of the whole
+    mask for a tool wholly in view)."""
     H, W = mask.shape
     ys, xs = np.nonzero(mask)
     pts = np.stack([xs, ys], 1).astype(float)
@@ -97,6 +107,7 @@ def mask_geometry(mask: np.ndarray, with_band: bool = False):
         if db[1] > db[0]:
             ax, s = -ax, -s
     far = c + ax * np.percentile(s, 99.7)
+    width, band_c = _band_width(pts, c, ax)
     if border.any():
         # the shaft's image direction from the half of the mask nearest its entry into the image
         # (the wrist and jaws bias a whole-mask principal axis)
@@ -106,21 +117,69 @@ def mask_geometry(mask: np.ndarray, with_band: bool = False):
         if near.sum() > 50:
             Xn = pts[near] - pts[near].mean(0)
             _, _, Vn = np.linalg.svd(Xn[:: max(1, len(Xn) // 5000)], full_matrices=False)
-            an = Vn[0] if Vn[0] @ (far - entry) > 0 else -Vn[0]
-            ax = an
+            ax = Vn[0] if Vn[0] @ (far - entry) > 0 else -Vn[0]
             c = pts[near].mean(0)
-            X = pts - c
-            s = X @ ax
-    # width across the shaft: perpendicular spread in a band 35-80% of the way from the tip back
+            width, band_c = _band_width(pts, c, ax)
+            edge = _shaft_edge_line(mask, entry, float(dist.max()), ax)
+            if edge is not None:             # the shaft's edges: not biased where the border clips it
+                c, ax, width = edge          # the width measured on the shaft itself, not on the wrist
+                band_c = c
+    return (far, ax, max(width, 2.0), c) + ((band_c,) if with_band else ())
+
+
+def _band_width(pts: np.ndarray, c: np.ndarray, ax: np.ndarray):
+    """Width (px) across the line (c, ax): the perpendicular spread of the mask in a band 35-80 % of
+    the way from the tip back, and the centre of that band."""
+    X = pts - c
+    s = X @ ax
     perp = X @ np.array([-ax[1], ax[0]])
     smax, smin = s.max(), s.min()
     band = (s < smax - 0.35 * (smax - smin)) & (s > smax - 0.8 * (smax - smin))
     if band.sum() < 20:
         band = np.ones_like(s, bool)
-    width = float(np.percentile(perp[band], 98) - np.percentile(perp[band], 2))
-    if with_band:
-        return far, ax, max(width, 2.0), c, pts[band].mean(0)
-    return far, ax, max(width, 2.0), c
+    return float(np.percentile(perp[band], 98) - np.percentile(perp[band], 2)), pts[band].mean(0)
+
+
+def _shaft_edge_line(mask: np.ndarray, entry: np.ndarray, reach: float, guess: np.ndarray):
+    """The shaft's image centre line from its two silhouette edges near its entry into the image
+    (contour points off the image border within half the mask's reach of the entry) -> (point, unit
+    direction along ``guess``, the shaft's width there in px) or None.  A principal axis of the mask pixels leans toward the image
+    border wherever the border clips the shaft obliquely (25 deg in one test view)."""
+    import cv2
+
+    H, W = mask.shape
+    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cs:
+        return None
+    b = np.concatenate([cc[:, 0, :] for cc in cs]).astype(float)
+    b = b[(b[:, 0] > 1) & (b[:, 1] > 1) & (b[:, 0] < W - 2) & (b[:, 1] < H - 2)
+          & (np.linalg.norm(b - entry, axis=1) < 0.5 * reach)]
+    if len(b) < 40:
+        return None
+    a = guess / np.linalg.norm(guess)
+    c = b.mean(0)
+    for _ in range(3):                       # both edges together, then each side's robust offset
+        n = np.array([-a[1], a[0]])
+        off = (b - c) @ n
+        sides = [b[off > 0], b[off < 0]]
+        if min(len(x) for x in sides) < 15:
+            return None
+        dirs, mids = [], []
+        for side in sides:
+            sc = side.mean(0)
+            _, sv, Vt = np.linalg.svd(side - sc, full_matrices=False)
+            if sv[0] < 3 * max(sv[1], 1e-9):          # not a straight edge
+                return None
+            dirs.append(Vt[0] if Vt[0] @ a > 0 else -Vt[0])
+            mids.append(sc)
+        a_new = dirs[0] + dirs[1]
+        a_new /= np.linalg.norm(a_new)
+        if math.degrees(math.acos(np.clip(a_new @ a, -1, 1))) > 40:
+            return None
+        a = a_new
+        n = np.array([-a[1], a[0]])
+        c = 0.5 * (mids[0] + mids[1])
+    return c, a, float(abs((mids[0] - mids[1]) @ n))
 
 
 def _shaft_rotation(d_cam: np.ndarray, roll: float) -> np.ndarray:
@@ -133,141 +192,52 @@ def _shaft_rotation(d_cam: np.ndarray, roll: float) -> np.ndarray:
     return np.stack([x, y, z], 1) @ rotvec_to_matrix([0, 0, roll])
 
 
-def fast_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
-    """Hypotheses placed so that the tool tip lands on the mask's distal end and the shaft's depth
-    agrees with its apparent width (known diameter), for each shaft inclination x roll x wrist."""
+def line_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
+    """Hypotheses whose shaft axis projects onto the mask's shaft line (:func:`mask_geometry`),
+    whatever the wrist does.
+
+    The axis lies in the plane back-projected from that line, through the point whose depth the
+    shaft's known diameter and apparent width give; in that plane its inclination is searched
+    (positive: the shaft runs away from the camera toward the tip).  For each inclination x depth x
+    roll x wrist / jaw state the tool slides along its axis until its tip is nearest the mask's
+    distal end, so a bent wrist does not pull the shaft off its line (as anchoring the shaft at the
+    tip does)."""
     far, ax, width, c, band = mask_geometry(mask, with_band=True)
     f = 0.5 * (camera.fx + camera.fy)
-    z_band = f * 2 * model.shaft_radius / width           # depth of the shaft where its width was measured
     Kinv = np.linalg.inv(camera.K)
-    r_far = Kinv @ np.array([far[0], far[1], 1.0])
-    L_px = float(np.linalg.norm(far - band))
-    qs_w = [q_dvrk_to_model(np.array([wp, wy, math.radians(cfg.jaw_deg)]))
-            for wp in np.radians(cfg.wrist_deg) for wy in np.radians(cfg.wrist_deg)]
-    tips = model.fk_numpy(np.array(qs_w))["tooltip"][:, :3, 3]          # tool tip in the shaft frame
+    u_far = Kinv @ np.array([far[0], far[1], 1.0])
+    u_far /= np.linalg.norm(u_far)
+    qs_w = [q_dvrk_to_model(np.array([p, y, j])) for p in np.radians(cfg.line_pitch_deg)
+            for y in np.radians(cfg.line_yaw_deg) for j in np.radians(cfg.line_jaw_deg)]
+    qs_w = np.array([q for q in qs_w if model.spec.limits.contains(q)])
+    tips = model.fk_numpy(qs_w)["tooltip"][:, :3, 3]              # (J, 3) tool tip in the shaft frame
     Ts, qs = [], []
-    for inc, sgn, zf, rot in itertools.product(np.radians(cfg.inclinations_deg), (1.0, -1.0), cfg.depth_factors,
-                                               np.radians(cfg.direction_offsets_deg)):
-        # the width band may fall on the (narrower) wrist when little shaft is visible: scan depth;
-        # a bent wrist or open jaws pull the mask's axis off the shaft's: scan the in-plane direction
-        c_, s_ = math.cos(rot), math.sin(rot)
-        axr = np.array([c_ * ax[0] - s_ * ax[1], s_ * ax[0] + c_ * ax[1]])
-        d = np.array([axr[0] * math.cos(inc), axr[1] * math.cos(inc), sgn * math.sin(inc)])
-        zb = z_band * zf
-        L3 = L_px * zb / f / max(math.cos(inc), 0.2)                # band -> tip along the shaft (m)
-        z_tip = max(zb + d[2] * L3, 0.01)
-        tip = r_far / r_far[2] * z_tip
-        for roll in np.linspace(0, 2 * math.pi, cfg.n_roll, endpoint=False):
-            R = _shaft_rotation(d, roll)
-            for qw, pt in zip(qs_w, tips):
-                T = np.eye(4)
-                T[:3, :3] = R
-                T[:3, 3] = tip - R @ pt
+    z_band = f * 2 * model.shaft_radius / width
+    pb = c + ((band - c) @ ax) * ax                      # the width's point on the shaft line
+    for zf in cfg.line_depth_factors:
+        Xb = Kinv @ np.array([pb[0], pb[1], 1.0]) * z_band * zf
+        X2 = Kinv @ np.array([pb[0] + 50 * ax[0], pb[1] + 50 * ax[1], 1.0]) * z_band * zf
+        e1 = (X2 - Xb) / np.linalg.norm(X2 - Xb)                # in the plane, parallel to the image
+        e3 = Xb - (Xb @ e1) * e1
+        e3 /= np.linalg.norm(e3)                                # in the plane, away from the camera
+        for inc in np.radians(cfg.line_incl_deg):
+            d = math.cos(inc) * e1 + math.sin(inc) * e3
+            for roll in np.linspace(0, 2 * math.pi, cfg.n_roll, endpoint=False):
+                R = _shaft_rotation(d, roll)
+                P0 = Xb + tips @ R.T                            # tips with the shaft origin at Xb
+                # slide along d: the closest approach of the line P0 + s d to the distal end's ray
+                b_, dd, e = d @ u_far, P0 @ d, P0 @ u_far
+                s_ = (b_ * e - dd) / max(1.0 - b_ * b_, 1e-9)
+                T = np.zeros((len(tips), 4, 4))
+                T[:, :3, :3] = R
+                T[:, :3, 3] = Xb + s_[:, None] * d
+                T[:, 3, 3] = 1.0
                 Ts.append(T)
-                qs.append(qw)
-    return np.array(Ts), np.array(qs)
-
-
-def _fit_line(pts):
-    c = pts.mean(0)
-    _, _, Vt = np.linalg.svd(pts - c, full_matrices=False)
-    return c, Vt[0]
-
-
-def shaft_from_mask(mask: np.ndarray, camera: Camera, radius: float):
-    """3-D shaft axis from the two silhouette edges of the shaft (exact for a cylinder of known radius).
-
-    Each edge line back-projects to a plane through the camera centre tangent to the shaft; the axis
-    lies at distance ``radius`` inside both planes: n1.p = n2.p = radius.  Returns (point on the axis,
-    unit direction toward the tip) in the camera frame, or None when the edges cannot be found."""
-    import cv2
-
-    H, W = mask.shape
-    far, ax, width, c = mask_geometry(mask)
-    ys, xs = np.nonzero(mask)
-    pts = np.stack([xs, ys], 1).astype(float)
-    dist_far = np.linalg.norm(pts - far, axis=1)
-    shaft = dist_far > 0.45 * dist_far.max()
-    if shaft.sum() < 100:
-        return None
-    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not cs:
-        return None
-    b = np.concatenate([cc[:, 0, :] for cc in cs]).astype(float)
-    inner = (b[:, 0] > 1) & (b[:, 1] > 1) & (b[:, 0] < W - 2) & (b[:, 1] < H - 2)
-    b = b[inner & (np.linalg.norm(b - far, axis=1) > 0.45 * dist_far.max())]
-    sc, sa = _fit_line(pts[shaft])
-    if sa @ ax < 0:
-        sa = -sa
-    perp = np.array([-sa[1], sa[0]])
-    off = (b - sc) @ perp
-    sides = [b[off > 0], b[off < 0]]
-    if min(len(x) for x in sides) < 20:
-        return None
-    Kinv = np.linalg.inv(camera.K)
-    ray_c = Kinv @ np.array([sc[0], sc[1], 1.0])
-    normals = []
-    for side in sides:
-        for _ in range(2):                   # refit without outliers (the wrist, mask noise)
-            lc, la = _fit_line(side)
-            dn = np.abs((side - lc) @ np.array([-la[1], la[0]]))
-            keep = dn < max(1.5, 2.5 * np.median(dn) + 1e-9)
-            if keep.sum() < 10:
-                break
-            side = side[keep]
-        lc, la = _fit_line(side)
-        r1 = Kinv @ np.array([lc[0], lc[1], 1.0])
-        r2 = Kinv @ np.array([lc[0] + 50 * la[0], lc[1] + 50 * la[1], 1.0])
-        n = np.cross(r1, r2)
-        n /= np.linalg.norm(n)
-        if n @ ray_c < 0:
-            n = -n
-        normals.append(n)
-    N = np.stack(normals)
-    d = np.cross(N[0], N[1])
-    if np.linalg.norm(d) < 1e-6:
-        return None
-    d /= np.linalg.norm(d)
-    p0 = N.T @ np.linalg.solve(N @ N.T, np.array([radius, radius]))
-    if p0[2] <= 0:
-        return None
-    # orient toward the tip: the projection must move toward the distal end
-    uv0 = camera.project(p0[None], distort=False)[0]
-    uv1 = camera.project((p0 + 0.01 * d)[None], distort=False)[0]
-    if (uv1 - uv0) @ (far - uv0) < 0:
-        d = -d
-    return p0, d, far
-
-
-def shaft_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
-    """Shaft axis from its edges; search the position along the axis x roll x wrist x jaw."""
-    sh = shaft_from_mask(mask, camera, model.shaft_radius)
-    if sh is None:
-        return None
-    p0, d, far = sh
-    Kinv = np.linalg.inv(camera.K)
-    r_far = Kinv @ np.array([far[0], far[1], 1.0])
-    r_far /= np.linalg.norm(r_far)
-    # the axis point closest to the far pixel's ray, then back by the straight-wrist tip distance
-    w0 = p0
-    a, b_, c_ = d @ d, d @ r_far, r_far @ r_far
-    dd, e = d @ w0, r_far @ w0
-    lam = (b_ * e - c_ * dd) / max(a * c_ - b_ * b_, 1e-12)
-    tip_on_axis = p0 + lam * d
-    origin0 = tip_on_axis - 0.0193 * d
-    qs_w = [q_dvrk_to_model(np.array([wp, wy, math.radians(jw)]))
-            for wp in np.radians(cfg.wrist_deg) for wy in np.radians(cfg.wrist_deg) for jw in cfg.jaw_open_deg]
-    Ts, qs = [], []
-    for ds in np.arange(cfg.axis_scan_mm[0], cfg.axis_scan_mm[1] + 1e-9, cfg.axis_scan_mm[2]) * 1e-3:
-        for roll in np.linspace(0, 2 * math.pi, cfg.n_roll, endpoint=False):
-            R = _shaft_rotation(d, roll)
-            for qw in qs_w:
-                T = np.eye(4)
-                T[:3, :3] = R
-                T[:3, 3] = origin0 + ds * d
-                Ts.append(T)
-                qs.append(qw)
-    return np.array(Ts), np.array(qs)
+                qs.append(qs_w)
+    Ts, qs = np.concatenate(Ts), np.concatenate(qs)
+    tip_z = np.einsum("bij,bj->bi", Ts[:, :3, :3], np.tile(tips, (len(Ts) // len(tips), 1)))[:, 2] + Ts[:, 2, 3]
+    keep = (Ts[:, 2, 3] > 0.01) & (tip_z > 0.01)
+    return Ts[keep], qs[keep]
 
 
 def paper_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
@@ -328,19 +298,28 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
         cands = [(res.T_camera_shaft[i].double().numpy(), res.q[i].double().numpy()) for i in order if res.ok[i]]
         best = _polish(renderer, model, Ks, views, cands, lm)
     else:
-        Ts, qs = fast_hypotheses(model, camera, mask, cfg)
-        hyp = shaft_hypotheses(model, camera, mask, cfg)
-        if hyp is not None:                  # both sets: the scores decide
-            Ts, qs = np.concatenate([hyp[0], Ts]), np.concatenate([hyp[1], qs])
+        Ts, qs = line_hypotheses(model, camera, mask, cfg)
+        if len(Ts) == 0:
+            raise ValueError("no valid coarse hypothesis (every one puts the tool behind the camera)")
         sw = cfg.weights if cfg.score_rgb else replace(cfg.weights, rgb=0.0)
         img_s = image if cfg.score_rgb else None
-        obs, K, _ = make_observation(camera, mask, img_s, win, cfg.score_size, dtype)
-        scores = score(renderer, obs, K, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), sw)
-        order = _diverse(Ts, torch.argsort(scores).numpy(), cfg.top_k)
-        # Levenberg-Marquardt on the distinct best, in score order, until one fits well
+        obs, K, _ = make_observation(camera, mask, img_s, wins[0] if cfg.score_window == "full" else win,
+                                     cfg.score_size, dtype)
+        scores = score(renderer, obs, K, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), sw).numpy()
         refined = []
-        for i in order:
-            b = _polish(renderer, model, Ks, views, [(Ts[i], qs[i])], lm)
+        if cfg.batch_n > 0 and hasattr(renderer, "gauss_newton_batch"):
+            # batched Levenberg-Marquardt on the best few of every shaft-direction / depth cell: a
+            # good hypothesis in the right cell can score worse than thousands of wrong ones
+            sel = _stratified(Ts, scores, cfg.batch_per_cell, cfg.batch_n)
+            Kb, vb, _ = make_views(camera, mask, None, cfg.batch_size, cfg.batch_size, dtype=dtype)
+            Tb, qb, cb = refine_lm_batch(renderer, model, Kb, vb, Ts[sel], qs[sel], LMConfig(max_iters=cfg.batch_iters))
+            order = _diverse(Tb, np.argsort(cb), cfg.polish_k, min_mm=2.0, min_deg=5.0)
+            cands = [(Tb[i], qb[i]) for i in order if np.isfinite(cb[i])]
+        else:
+            cands = [(Ts[i], qs[i]) for i in _diverse(Ts, np.argsort(scores), cfg.top_k)]
+        # Levenberg-Marquardt on the distinct best at full resolution, in order, until one fits well
+        for T, q in cands:
+            b = _polish(renderer, model, Ks, views, [(T, q)], lm)
             if b is not None:
                 refined.append(b)
                 if b[2] < cfg.good_cost:
@@ -456,6 +435,25 @@ def _distinct(T1, q1, T2, q2, mm: float = 2.0, deg: float = 5.0) -> bool:
     return bool(np.linalg.norm(T1[:3, 3] - T2[:3, 3]) * 1e3 > mm
                 or math.degrees(rotation_angle(T1[:3, :3], T2[:3, :3])) > deg
                 or np.degrees(np.abs(np.asarray(q1) - np.asarray(q2))).max() > deg)
+
+
+def _stratified(Ts: np.ndarray, scores: np.ndarray, per_cell: int, n: int) -> np.ndarray:
+    """Indices of up to ``n`` hypotheses: the ``per_cell`` best distinct ones of every cell of shaft
+    direction (15 deg bins of inclination and of image direction) x depth (5 mm bins of the shaft
+    origin), taken round-robin (every cell's best, in score order, then every cell's second, ...)."""
+    d = Ts[:, :3, 2]
+    inc = np.degrees(np.arcsin(np.clip(d[:, 2], -1, 1)))
+    az = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
+    key = np.stack([np.round(inc / 15), np.round(az / 15) % 24, np.round(Ts[:, 2, 3] / 0.005)], 1).astype(np.int64)
+    _, cell = np.unique(key, axis=0, return_inverse=True)
+    order = np.argsort(scores)
+    ranked = []                              # (rank within its cell, score, index)
+    for c in np.unique(cell):
+        members = order[cell[order] == c]
+        ranked += [(k, scores[i], i) for k, i in enumerate(_diverse(Ts, members[: 20 * per_cell], per_cell,
+                                                                     min_mm=2.0, min_deg=10.0))]
+    ranked.sort()                            # every cell's best first, then every cell's second, ...
+    return np.array([i for _, _, i in ranked[:n]], dtype=np.int64)
 
 
 def _diverse(Ts: np.ndarray, order: np.ndarray, k: int, min_mm: float = 4.0, min_deg: float = 25.0) -> list:

@@ -395,3 +395,59 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
     # loss: the image residual cost alone (no prior, no contour term), comparable across calls
     return RefineResult(Tc[None], qc[None], torch.tensor([img_cost]), terms, np.array(hist)[:, None], np.array([it]),
                         [reason], ok)
+
+
+def refine_lm_batch(renderer, model, K, obs, T0, q0, cfg: LMConfig | None = None):
+    """Levenberg-Marquardt on B hypotheses at once (silhouette residuals; renderers with
+    ``gauss_newton_batch``): each hypothesis keeps its own damping and accepts or rejects its own
+    steps, while one kernel pass per view and iteration serves them all.  ``T0`` (B, 4, 4), ``q0``
+    (B, 3) -> (T (B, 4, 4), q (B, 3), image cost (B,)) as float64 numpy; states put behind the camera
+    get cost inf.  The coarse estimator uses it to widen the basin of many hypotheses cheaply."""
+    from .geometry import rotvec_to_matrix
+
+    if not hasattr(renderer, "gauss_newton_batch"):
+        raise RefineError(f"{type(renderer).__name__} has no batched Gauss-Newton kernel")
+    cfg = cfg or LMConfig()
+    views = []
+    for k, o in _views(K, obs, torch.float64, "cpu"):
+        v = o.valid.double().numpy() if o.valid is not None else np.ones(tuple(o.mask.shape))
+        views.append((k.numpy().reshape(3, 3), o.mask.double().numpy(), v, max(float(v.sum()), 1.0)))
+    nv = len(views)
+    lim = model.spec.limits
+    T = np.array(T0, dtype=np.float64).reshape(-1, 4, 4)
+    q = lim.project(np.array(q0, dtype=np.float64).reshape(-1, 3))
+    nB = len(T)
+
+    def evaluate(Tb, qb, want_j):
+        JtJ, g, c = np.zeros((len(Tb), 9, 9)), np.zeros((len(Tb), 9)), np.zeros(len(Tb))
+        for k, m, v, npx in views:
+            a, b, cc, _ = renderer.gauss_newton_batch(Tb, qb, k, m, None, v, math.sqrt(cfg.w_sil / (npx * nv)), 0.0,
+                                                      want_j, cfg.render.sigma_px, cfg.render.depth_tau)
+            JtJ, g, c = JtJ + a, g + b, c + cc
+        c[~(Tb[:, 2, 3] > 0) | ~np.isfinite(c)] = np.inf
+        return JtJ, g, c
+
+    JtJ, g, cost = evaluate(T, q, cfg.max_iters > 0)
+    lam = np.full(nB, cfg.lam0)
+    active = np.isfinite(cost)
+    for _ in range(cfg.max_iters):
+        idx = np.nonzero(active)[0]
+        if len(idx) == 0:
+            break
+        d = np.maximum(np.einsum("bii->bi", JtJ[idx]), 1e-12)
+        A = JtJ[idx] + lam[idx, None, None] * (d[:, :, None] * np.eye(9))
+        dx = -np.linalg.solve(A + 1e-15 * np.eye(9), g[idx][..., None])[..., 0]
+        Tn = T[idx].copy()
+        Tn[:, :3, :3] = rotvec_to_matrix(dx[:, :3]) @ T[idx, :3, :3]
+        Tn[:, :3, 3] += dx[:, 3:6]
+        qn = lim.project(q[idx] + dx[:, 6:9])
+        Jn, gn, cn = evaluate(Tn, qn, True)
+        ok = cn < cost[idx]
+        acc = idx[ok]
+        rel = (cost[acc] - cn[ok]) / np.maximum(cost[acc], 1e-30)
+        T[acc], q[acc], JtJ[acc], g[acc], cost[acc] = Tn[ok], qn[ok], Jn[ok], gn[ok], cn[ok]
+        lam[acc] = np.maximum(lam[acc] / 3, 1e-7)
+        lam[idx[~ok]] *= 10
+        active[acc[rel < cfg.tol]] = False
+        active[idx[~ok][lam[idx[~ok]] > 1e4]] = False
+    return T, q, cost

@@ -617,29 +617,33 @@ def render_numba(a, b, ra, rb, K, f, color, part, H, W, sigma, tau):
 
 def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, tgt, valid, w_sil, w_rgb, want_j,
                       sigma, tau):
-    """See :meth:`PrimitiveRenderer.gauss_newton`."""
-    T_sl, screws = model.fk_links_jac(q0[None], links)
-    Tp = T_sl[0, li]                                                   # (P, 4, 4)
-    R0, t0 = T0[:3, :3], T0[:3, 3]
+    """See :meth:`PrimitiveRenderer.gauss_newton`.  ``T0`` (B, 4, 4) and ``q0`` (B, 3): B states
+    against one observation in one parallel pass -> JtJ (B, 9, 9), Jtr (B, 9), cost (B,), alpha (B, H, W)."""
+    nB = len(T0)
+    T_sl, screws = model.fk_links_jac(q0, links)
     P = len(li)
-    M = np.zeros((1, P, 6, 9))
-    ends = []
+    M = np.zeros((nB, P, 6, 9))
+    ends = np.zeros((2, nB, P, 3))
+    Tp = T_sl[:, li]                                                   # (B, P, 4, 4)
+    R0, t0 = T0[:, :3, :3], T0[:, :3, 3]
     for e, pl in enumerate((a_l, b_l)):
-        p_s = np.einsum("pij,pj->pi", Tp[:, :3, :3], pl) + Tp[:, :3, 3]      # shaft frame
-        ends.append(p_s @ R0.T + t0)
-        M[0, :, 3 * e:3 * e + 3] = ToolModel.point_jacobians(R0, p_s, screws, li)
-    A = np.ascontiguousarray(ends[0][None])
-    Bv = np.ascontiguousarray(ends[1][None])
+        p_s = np.einsum("bpij,pj->bpi", Tp[..., :3, :3], pl) + Tp[..., :3, 3]     # shaft frame
+        ends[e] = np.einsum("bij,bpj->bpi", R0, p_s) + t0[:, None]
+        M[:, :, 3 * e:3 * e + 3] = ToolModel.point_jacobians(R0, p_s, screws, li)
+    A = np.ascontiguousarray(ends[0])
+    Bv = np.ascontiguousarray(ends[1])
     H, W = mask.shape
-    Kn = K[None]
-    fp = _footprints(A, Bv, RA[None], RB[None], Kn, H, W, sigma)
-    alpha = np.zeros((1, H, W))
-    JtJ = np.zeros((1, H, 9, 9))
-    Jtr = np.zeros((1, H, 9))
-    cost = np.zeros((1, H))
+    Kn = np.broadcast_to(K, (nB, 3, 3))
+    RAb = np.ascontiguousarray(np.broadcast_to(RA, (nB, P)))
+    RBb = np.ascontiguousarray(np.broadcast_to(RB, (nB, P)))
+    fp = _footprints(A, Bv, RAb, RBb, Kn, H, W, sigma)
+    alpha = np.zeros((nB, H, W))
+    JtJ = np.zeros((nB, H, 9, 9))
+    Jtr = np.zeros((nB, H, 9))
+    cost = np.zeros((nB, H))
     if tgt is None:
         tgt, w_rgb = np.zeros((1, 1, 3)), 0.0
-    _gauss_newton(A, Bv, np.ascontiguousarray(RA[None]), np.ascontiguousarray(RB[None]), np.linalg.inv(Kn),
-                  np.array([0.5 * (K[0, 0] + K[1, 1])]), col, fp, H, W, sigma, tau, M, np.ascontiguousarray(mask),
-                  np.ascontiguousarray(tgt), np.ascontiguousarray(valid), w_sil, w_rgb, want_j, alpha, JtJ, Jtr, cost)
-    return JtJ[0].sum(0), Jtr[0].sum(0), float(cost.sum()), alpha[0]
+    _gauss_newton(A, Bv, RAb, RBb, np.ascontiguousarray(np.linalg.inv(Kn)), np.full(nB, 0.5 * (K[0, 0] + K[1, 1])), col,
+                  fp, H, W, sigma, tau, M, np.ascontiguousarray(mask), np.ascontiguousarray(tgt),
+                  np.ascontiguousarray(valid), w_sil, w_rgb, want_j, alpha, JtJ, Jtr, cost)
+    return JtJ.sum(1), Jtr.sum(1), cost.sum(1), alpha

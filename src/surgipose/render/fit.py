@@ -24,7 +24,7 @@ from ..geometry import look_at, np_invert
 from ..tool.model import PARTS, ToolModel
 from .primitives import PrimitiveRenderer, PrimitiveSet, _numba_available, render_torch
 
-FIT_VERSION = 3
+FIT_VERSION = 4
 
 
 def cache_dir() -> Path:
@@ -198,8 +198,16 @@ def random_views(model: ToolModel, n: int, size: int, seed: int = 0):
     return out
 
 
-def refine_primitives(model: ToolModel, prims: PrimitiveSet, n_views: int = 32, size: int = 72, iters: int = 120,
-                      lr: float = 3e-4, seed: int = 0, verbose: bool = False) -> tuple[PrimitiveSet, dict]:
+def refine_primitives(model: ToolModel, prims: PrimitiveSet, n_views: int = 48, size: int = 128, iters: int = 400,
+                      lr: float = 5e-4, lr_radius: float = 3e-2, sigma_px: float = 0.5, decay: float = 0.995,
+                      seed: int = 0, verbose: bool = False) -> tuple[PrimitiveSet, dict]:
+    """Adam on the cone end points (``lr``, metres) and log radii (``lr_radius``) so that the soft
+    silhouettes (``sigma_px``) match the exact mesh silhouettes in squared error over ``n_views``
+    random close views at ``size``^2.  Squared error, not a soft IoU: at a straight edge a blurred
+    silhouette against a hard one is minimal at the true edge, while a soft IoU rewards shrinking
+    (the last fit's cones were 0.3-0.5 mm thin on the dvrk_model wrist, which a fit pays back by
+    moving the tool ~10 mm toward the camera).  The radii move in log space at their own, larger
+    rate (a shared rate of 3e-4 left them within 4 % of the initial slab estimate)."""
     views = random_views(model, n_views, size, seed)
     targets = torch.tensor(np.stack([mesh_mask(model, T, q, K, size, size) for T, q, K in views]), dtype=torch.float64)
     Ts = torch.tensor(np.stack([v[0] for v in views]))
@@ -209,7 +217,7 @@ def refine_primitives(model: ToolModel, prims: PrimitiveSet, n_views: int = 32, 
     b = torch.tensor(prims.b, requires_grad=True)
     lra = torch.tensor(np.log(np.maximum(prims.ra, 1e-5)), requires_grad=True)
     lrb = torch.tensor(np.log(np.maximum(prims.rb, 1e-5)), requires_grad=True)
-    opt = torch.optim.Adam([a, b, lra, lrb], lr=lr)
+    opt = torch.optim.Adam([{"params": [a, b], "lr": lr}, {"params": [lra, lrb], "lr": lr_radius}])
     rend = PrimitiveRenderer(model, prims, backend="torch")
     links = rend._links
     li = torch.as_tensor(rend._link_index)
@@ -228,10 +236,10 @@ def refine_primitives(model: ToolModel, prims: PrimitiveSet, n_views: int = 32, 
         ac = (T_cl[..., :3, :3] @ a[None, :, :, None])[..., 0] + T_cl[..., :3, 3]
         bc = (T_cl[..., :3, :3] @ b[None, :, :, None])[..., 0] + T_cl[..., :3, 3]
         ra, rb = lra.exp().expand(len(Ks), -1), lrb.exp().expand(len(Ks), -1)
-        al, *_ = raster(ac, bc, ra, rb, Ks, f, color, part, size, size, 0.7, 5e-4)
-        inter = (al * targets).sum((1, 2))
-        union = (al + targets - al * targets).sum((1, 2))
-        return (1 - inter / union).mean()
+        al, *_ = raster(ac, bc, ra, rb, Ks, f, color, part, size, size, sigma_px, 5e-4)
+        return (((al - targets) ** 2).sum((1, 2)) / area).mean()
+
+    area = targets.sum((1, 2)).clamp_min(1.0)
 
     hist = []
     for it in range(iters):
@@ -239,12 +247,14 @@ def refine_primitives(model: ToolModel, prims: PrimitiveSet, n_views: int = 32, 
         loss = iou_loss()
         loss.backward()
         opt.step()
+        for g in opt.param_groups:
+            g["lr"] *= decay
         hist.append(float(loss.detach()))
-        if verbose and it % 25 == 0:
-            print(f"fit iter {it}: 1-IoU {hist[-1]:.4f}")
+        if verbose and it % 50 == 0:
+            print(f"fit iter {it}: squared silhouette error / area {hist[-1]:.4f}")
     out = PrimitiveSet(prims.links, a.detach().numpy(), b.detach().numpy(), lra.exp().detach().numpy(),
                        lrb.exp().detach().numpy(), prims.part, prims.color)
-    return out, {"initial_1_minus_iou": hist[0], "final_1_minus_iou": hist[-1], "iters": iters}
+    return out, {"initial_sq_error": hist[0], "final_sq_error": hist[-1], "iters": iters}
 
 
 def get_primitives(model: ToolModel, use_cache: bool = True, refine: bool = True, verbose: bool = False) -> PrimitiveSet:
@@ -263,7 +273,14 @@ def get_primitives(model: ToolModel, use_cache: bool = True, refine: bool = True
     prims = initial_primitives(model)
     info = {}
     if refine:
+        import sys
+        import time
+
+        t0 = time.perf_counter()
+        print(f"surgipose: fitting the round-cone search model of '{model.name}' to its meshes (once; cached in "
+              f"{path.parent})", file=sys.stderr, flush=True)
         prims, info = refine_primitives(model, prims, verbose=verbose)
+        info["seconds"] = round(time.perf_counter() - t0, 1)
     prims = snap_shaft(model, prims)
     if use_cache:
         tmp = path.with_suffix(".tmp")

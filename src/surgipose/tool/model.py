@@ -335,28 +335,37 @@ class ToolModel:
         """Per-link twists (L, 9, 6) = [omega_c, v_c] of the increment x = [omega, dt, dq] of
         :func:`surgipose.refine.refine_lm` (R = Exp(omega) R0, t = t0 + dt, q = q0 + dq): a camera-frame
         point X fixed to link l moves as dX/dx_c = omega_c x X + v_c.  ``screws`` from
-        :meth:`fk_links_jac` (one state)."""
-        tw = np.zeros((n_links, 9, 6))
+        :meth:`fk_links_jac` (one state).  Batched: ``R0`` (B, 3, 3), ``t0`` (B, 3) and screws of B
+        states -> (B, L, 9, 6)."""
+        batched = R0.ndim == 3
+        R0, t0 = (R0, t0) if batched else (R0[None], t0[None])
+        nB = len(R0)
+        tw = np.zeros((nB, n_links, 9, 6))
         eye = np.eye(3)
-        tw[:, 0:3, 0:3] = eye
-        tw[:, 0:3, 3:6] = -np_cross(eye, t0[None])          # omega x (X - t0): R turns, t stays
-        tw[:, 3:6, 3:6] = eye
+        tw[:, :, 0:3, 0:3] = eye
+        tw[:, :, 0:3, 3:6] = -np_cross(eye[None], t0[:, None])[:, None]     # omega x (X - t0): R turns, t stays
+        tw[:, :, 3:6, 3:6] = eye
         for i, sign, jtype, down, w, o in screws:
-            wc = sign * (R0 @ w[0])
+            wc = sign * np.einsum("bij,bj->bi", R0, w[:nB] if batched else w[:1])
             if jtype == "prismatic":
-                tw[down, 6 + i, 3:6] += wc
+                tw[:, down, 6 + i, 3:6] += wc[:, None]
             else:
-                tw[down, 6 + i, 0:3] += wc
-                tw[down, 6 + i, 3:6] -= np_cross(wc, R0 @ o[0] + t0)
-        return tw
+                oc = np.einsum("bij,bj->bi", R0, o[:nB] if batched else o[:1]) + t0
+                tw[:, down, 6 + i, 0:3] += wc[:, None]
+                tw[:, down, 6 + i, 3:6] -= np_cross(wc, oc)[:, None]
+        return tw if batched else tw[0]
 
     @staticmethod
     def point_jacobians(R0: np.ndarray, p_s: np.ndarray, screws, li: np.ndarray) -> np.ndarray:
         """d X / d x (N, 3, 9) of points ``p_s`` (N, 3, shaft frame) fixed to links ``li`` (N,), from
-        :meth:`increment_twists` (with X = R0 p_s, the translation playing no part)."""
-        tw = ToolModel.increment_twists(R0, np.zeros(3), screws, int(li.max()) + 1)[li]    # (N, 9, 6)
-        X = p_s @ R0.T
-        return np.swapaxes(np_cross(tw[..., :3], X[:, None, :]) + tw[..., 3:], 1, 2)
+        :meth:`increment_twists` (with X = R0 p_s, the translation playing no part).  Batched:
+        ``R0`` (B, 3, 3), ``p_s`` (B, N, 3) -> (B, N, 3, 9)."""
+        batched = R0.ndim == 3
+        R0b, p_b = (R0, p_s) if batched else (R0[None], p_s[None])
+        tw = ToolModel.increment_twists(R0b, np.zeros((len(R0b), 3)), screws, int(li.max()) + 1)[:, li]   # (B, N, 9, 6)
+        X = np.einsum("bij,bnj->bni", R0b, p_b)
+        J = np.swapaxes(np_cross(tw[..., :3], X[:, :, None, :]) + tw[..., 3:], 2, 3)
+        return J if batched else J[0]
 
     @staticmethod
     def point_grads_to_state(R: np.ndarray, p_s: np.ndarray, g: np.ndarray, screws, li: np.ndarray):
