@@ -16,8 +16,9 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .coarse import CoarseConfig, coarse_estimate, joint_recheck
+from .coarse import CoarseConfig, _roll_flip, coarse_estimate, joint_recheck
 from .crop import make_views
+from .geometry import rotation_angle
 from .objective import hard_iou
 from .refine import LMConfig, RefineConfig, RefineError, refine, refine_lm
 from .table import STATUSES, KinematicsTable, TableWriter, read_csv, truncate_incomplete
@@ -37,6 +38,8 @@ class TrackConfig:
     recent_floor: float = 5e-4         # ... that median taken as at least this
     joint_recheck_every: int = 5       # frames between wrist / jaw searches at the tracked pose (0: never)
     joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
+    twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
+                                       # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
     min_mask_px: int = 30
     use_rgb: bool = True
     method: str = "lm"                 # per-frame refinement: "lm" (Levenberg-Marquardt) or "adam"
@@ -241,6 +244,11 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             b = finish(T, q, 0)
             if b is not None:
                 T, q, loss, iou = b[:4]
+            if prev is not None:     # continuity breaks the near tie of the 180-degree roll twin
+                tw = finish(*_roll_flip(T, q), 0)
+                if (tw is not None and tw[2] <= cfg.twin_tie * loss and tw[3] >= cfg.min_iou
+                        and rotation_angle(tw[0][:3, :3], prev[0][:3, :3]) < rotation_angle(T[:3, :3], prev[0][:3, :3])):
+                    T, q, loss, iou = tw[:4]
     except (RefineError, ValueError):
         return (*tracked, True, None) if tracked is not None else ("lost", None, None, np.nan, np.nan, 0, True, None)
     finally:
