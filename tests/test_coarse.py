@@ -103,3 +103,19 @@ def test_coarse_basin_rate(setup):
         e = errors(model, res.T_camera_shaft, res.q, Tg, qg)
         ok += e["tip_mm"] < 5 and e["shaft_deg"] < 5
     assert ok >= 0.75 * len(frames), ok          # measured: 19/20 on the bench (seed 100)
+
+
+def test_pitch_swaps_keep_the_distal_links_in_place(setup):
+    from surgipose.coarse import pitch_swaps
+
+    model, _, cam = setup
+    Tg, qg, _ = _frames(model, cam, 1, seed=4)[0]
+    sw = pitch_swaps(model, Tg, qg, np.radians([-30.0, 20.0, 170.0]))
+    assert len(sw) == 2                                # 170 deg leaves the pitch limits
+    fk0 = model.fk_numpy(qg)
+    for (T, q), d in zip(sw, np.radians([-30.0, 20.0])):
+        assert q[0] == pytest.approx(qg[0] - d) and np.allclose(q[1:], qg[1:])
+        fk = model.fk_numpy(q)
+        np.testing.assert_allclose(T @ fk["tooltip"], Tg @ fk0["tooltip"], atol=1e-12)
+        ang = math.degrees(math.acos(np.clip(T[:3, 2] @ Tg[:3, 2], -1, 1)))
+        assert ang == pytest.approx(abs(math.degrees(d)), abs=1e-6)      # the shaft did turn

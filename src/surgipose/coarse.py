@@ -64,6 +64,7 @@ class CoarseConfig:
     grid_pitch_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_yaw_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_jaw_deg: tuple = (0.0, 20.0, 40.0, 60.0, 80.0)
+    swap_deg: tuple = (-40.0, -25.0, -12.0, 12.0, 25.0, 40.0)   # pitch_swaps tried by joint_recheck
     paper_iters: int = 30
     weights: LossWeights = field(default_factory=LossWeights)
 
@@ -393,12 +394,43 @@ def joint_recheck(renderer, model, camera: Camera, mask: np.ndarray, window, Ks,
     ``cfg.score_size`` (coarser than the coarse estimator's ``joint_size``: it runs every few frames)."""
     cfg = cfg or CoarseConfig()
     T, q = np.asarray(T, float), np.asarray(q, float)
+    w = replace(cfg.weights, rgb=0.0)
     obs_j, K_j, _ = make_observation(camera, mask, None, window, cfg.score_size, torch.float32)
-    grid, sc = _joint_grid_scores(renderer, model, K_j, obs_j, T, q, cfg, replace(cfg.weights, rgb=0.0))
-    better = [i for i in torch.argsort(sc).tolist() if sc[i] < 0.98 * sc[-1]][:keep]      # sc[-1]: q itself
-    if not better:
+    grid, sc = _joint_grid_scores(renderer, model, K_j, obs_j, T, q, cfg, w)
+    cands = [(T, grid[i]) for i in torch.argsort(sc).tolist() if sc[i] < 0.98 * sc[-1]][:keep]   # sc[-1]: q itself
+    # the shaft turned about the wrist-pitch axis with the pitch undoing it: the same wrist and jaws,
+    # another shaft inclination (which a short or end-on shaft barely shows), scored on the whole-mask crop
+    swaps = pitch_swaps(model, T, q, np.radians(cfg.swap_deg))
+    if swaps:
+        Tw = torch.tensor(np.array([T] + [x[0] for x in swaps]), dtype=Ks[0].dtype)
+        qw = torch.tensor(np.array([q] + [x[1] for x in swaps]), dtype=Ks[0].dtype)
+        ssw = score(renderer, views[0], Ks[0], Tw, qw, w)
+        cands += [swaps[i - 1] for i in torch.argsort(ssw).tolist() if i > 0 and ssw[i] < 0.98 * ssw[0]][:1]
+    if not cands:
         return None
-    return _polish(renderer, model, Ks, views, [(T, grid[i]) for i in better], LMConfig(max_iters=lm_iters))
+    return _polish(renderer, model, Ks, views, cands, LMConfig(max_iters=lm_iters))
+
+
+def pitch_swaps(model, T, q, deltas) -> list:
+    """States (T', q') with the shaft turned by each angle of ``deltas`` (rad) about the wrist-pitch
+    axis and the wrist pitch changed to undo it: every link beyond the pitch joint keeps its pose in
+    the camera frame.  States outside the joint limits are left out."""
+    _, screws = model.fk_links_jac(np.asarray(q, float)[None], model.geometry_links)
+    ax = [(sg, w[0], o[0]) for i, sg, jt, _, w, o in screws if i == 0 and jt != "prismatic"]
+    if not ax:
+        return []
+    sg, w, o = ax[0]
+    out = []
+    for d in deltas:
+        qn = np.array(q, float)
+        qn[0] -= d
+        if not model.spec.limits.contains(qn):
+            continue
+        G = np.eye(4)
+        G[:3, :3] = rotvec_to_matrix(w * sg * d)
+        G[:3, 3] = o - G[:3, :3] @ o
+        out.append((T @ G, qn))
+    return out
 
 
 def _roll_flip(T, q):

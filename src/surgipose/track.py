@@ -32,6 +32,7 @@ class TrackConfig:
     max_cost: float = 0.003            # fit cost above which the frame is suspect (a wrong basin fits the
                                        # silhouette but not the details): the coarse estimator is tried
     recheck_every: int = 15            # ... at most this often, and its answer kept only if it fits better
+    suspect_factor: float = 2.0        # ... or above this x the recent tracked frames' median cost (when higher)
     lost_factor: float = 4.0           # a cost above lost_factor x max_cost is re-checked on every frame;
                                        # a re-initialisation costing more than that, or more than
                                        # lost_factor x the recent tracked frames' median cost, is "lost"
@@ -229,8 +230,11 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                         search_out = None            # the search state no longer matches
                 # a suspect fit is re-checked with the coarse estimator at most every recheck_every
                 # frames; a far worse one (lost_factor x max_cost) always is
-                if (cfg.method != "lm" or tracked[3] <= cfg.max_cost
-                        or (not allow_recheck and tracked[3] <= cfg.lost_factor * cfg.max_cost)):
+                # (suspect: above max_cost, or above suspect_factor x what this video's frames cost:
+                # noisy masks cost more, and a re-initialisation there is a coin toss between near-twins)
+                suspect = max(cfg.max_cost, cfg.suspect_factor * usual_cost) if usual_cost else cfg.max_cost
+                if (cfg.method != "lm" or tracked[3] <= suspect
+                        or (not allow_recheck and tracked[3] <= cfg.lost_factor * suspect)):
                     return (*tracked, False, search_out)
         except (RefineError, ValueError):
             pass
