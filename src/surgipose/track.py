@@ -39,6 +39,10 @@ class TrackConfig:
     recent_floor: float = 5e-4         # ... that median taken as at least this
     joint_recheck_every: int = 5       # frames between wrist / jaw searches at the tracked pose (0: never)
     joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
+    twin_frames: int = 10              # after a re-initialisation the 180-degree roll twin is tracked beside it
+                                       # for this many frames and the lower summed cost wins (0: off); those rows
+                                       # are written when it is decided
+    twin_gain: float = 0.9             # ... the twin replaces the track when its summed cost is below twin_gain x the track's
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
     min_mask_px: int = 30
@@ -101,6 +105,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     search = None        # "exact" mode: the search model's own state at prev_ok
     recent = []          # costs of the last tracked frames (what this video's fits usually cost)
     last_coarse = last_joint = -10**9
+    twin = None          # the 180-degree roll twin followed beside a fresh re-initialisation
+    pending = []         # rows held back until that is decided
     it = iter(frames)
     try:
         while True:
@@ -119,6 +125,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             if m is None or m.sum() < cfg.min_mask_px:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
                 vel = search = None
+                if twin is not None:
+                    twin["gap"] = True
             else:
                 allow = idx - last_coarse >= cfg.recheck_every
                 jc = cfg.joint_recheck_every > 0 and idx - last_joint >= cfg.joint_recheck_every
@@ -139,6 +147,29 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 if T is not None and status != "lost":
                     prev = (T, q)
                     prev_ok = idx
+                if twin is not None and status in ("tracked", "reinitialised") and not ran:
+                    # the twin follows its own track through the same frame (no coarse fallback)
+                    tw = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, twin["prev"],
+                              twin["vel"] if not twin["gap"] else None, cfg, False, stage, False, fine, mode,
+                              twin["search"] if not twin["gap"] else None, None, no_coarse=True)
+                    twin["gap"] = False
+                    if tw[0] != "tracked":
+                        twin = None              # the twin does not even track: the track stands
+                    else:
+                        twin["vel"] = (tw[1], twin["prev"][0])
+                        twin["prev"], twin["search"] = (tw[1], tw[2]), tw[7]
+                        twin["cost"] += tw[3]
+                        twin["main"] += loss
+                        twin["rows"].append((len(pending), tw))
+                elif twin is not None and status != "no_mask":
+                    twin = None                  # lost, or re-initialised again: it starts over
+                if status == "reinitialised" and cfg.twin_frames > 0 and T is not None:
+                    twin = _start_twin(renderer, model, camera, m, T, q, cfg, fine, mode)
+                    if twin is not None:
+                        first = twin.pop("first")
+                        twin["rows"].append((len(pending), ("reinitialised", *first)))
+                        twin["cost"], twin["main"] = first[2], loss
+                        twin["usual"] = max(float(np.median(recent)), cfg.recent_floor) if recent else None
             if T is None or status == "lost":
                 row.update({c: np.nan for c in ("tx", "ty", "tz", "qx", "qy", "qz", "qw", "wrist_pitch", "wrist_yaw",
                                                 "jaw", "jaw_1", "jaw_2")})
@@ -146,15 +177,32 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 row.update(KinematicsTable.from_states(model, [idx], [t_s], T[None], q[None]).row(0))
             ms = 1e3 * (time.perf_counter() - t0)
             row.update(status=status, loss=loss, iou=iou, iterations=nit, ms=ms)
-            tw = time.perf_counter()
-            writer.write_row(row)
-            stage["write"] += time.perf_counter() - tw
+            pending.append(row)
+            if twin is not None and len(twin["rows"]) >= cfg.twin_frames:
+                usual = twin["usual"]
+                if (twin["cost"] < cfg.twin_gain * twin["main"]         # the twin explains these frames better
+                        and (usual is None or twin["cost"] <= 1.5 * usual * len(twin["rows"]))):   # and tracks well
+                    for k, tw in twin["rows"]:
+                        r = pending[k]
+                        r.update(KinematicsTable.from_states(model, [r["frame"]], [r["time_s"]], tw[1][None],
+                                                             tw[2][None]).row(0))
+                        r.update(loss=tw[3], iou=tw[4])
+                    prev, vel, search = twin["prev"], twin["vel"], twin["search"]
+                twin = None
+            if twin is None:
+                tw = time.perf_counter()
+                for r in pending:
+                    writer.write_row(r)
+                pending = []
+                stage["write"] += time.perf_counter() - tw
             stats[status] += 1
             times.append(ms)
             iters.append(nit)
             if progress is not None:
                 progress.update(1)
     finally:
+        for r in pending:                # undecided twin: the track's own rows
+            writer.write_row(r)
         writer.close()
     n = int(sum(stats.values()))
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
@@ -166,8 +214,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
-         usual_cost: float | None = None):
+         usual_cost: float | None = None, no_coarse: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
+    ``no_coarse``: never fall back to the coarse estimator (a frame it would take is "lost").
     ``mode``: how ``fine`` is used ("hybrid" | "exact", see :class:`TrackConfig`); None: not at all.
     ``search``: in "exact" mode, the search model's own fit of the previous frame (or None).
     ``usual_cost``: what recent tracked frames cost (a re-initialisation far above it is "lost")."""
@@ -238,6 +287,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     return (*tracked, False, search_out)
         except (RefineError, ValueError):
             pass
+    if no_coarse:
+        return ("lost", None, None, np.nan, np.nan, 0, False, None) if tracked is None else (*tracked, False, search_out)
     tk = time.perf_counter()
     try:
         c = coarse_estimate(renderer, model, camera, mask, rgb, cfg.coarse, fine=fine)
@@ -273,6 +324,25 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
         except (RefineError, ValueError):
             pass
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
+
+
+def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode):
+    """The roll twin of a re-initialised state, refined on the same frame like the state itself
+    (the same crops and final step) -> the twin record the tracker follows, or None."""
+    T2, q2 = _roll_flip(T, q)
+    views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size)
+    r = refine_lm(renderer, model, views[0], views[1], torch.tensor(T2), torch.tensor(q2), cfg.lm)
+    if not r.ok[0]:
+        return None
+    S = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
+    if fine is not None and mode is not None:
+        k, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
+        r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.tensor(S[0]), torch.tensor(S[1]), lm)
+        if not r.ok[0]:
+            return None
+    st = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
+    return {"prev": st, "vel": None, "search": S if mode == "exact" else None, "gap": False, "cost": 0.0,
+            "main": 0.0, "rows": [], "first": (*st, float(r.loss[0]), float(r.terms["hard_iou"][0]))}
 
 
 def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg: TrackConfig):
