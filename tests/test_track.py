@@ -195,3 +195,34 @@ def test_track_with_the_exact_mesh_both_modes(tmp_path, builtin_tool, video, mod
     with pytest.raises(ValueError, match="fine_mode"):
         track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 1), lambda i: ms[i], tmp_path / "x.csv",
                      TrackConfig(fine_mode="bogus"), fine=fine)
+
+
+def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tmp_path, builtin_tool, video,
+                                                                               monkeypatch):
+    """The coarse estimate of the first frame is forced to the truth's 180-degree roll twin (a near
+    twin silhouette); following both for twin_frames frames, the truth's track costs less and its
+    states replace the held-back rows."""
+    import surgipose.track as trk
+    from surgipose.coarse import CoarseResult, _roll_flip
+    from surgipose.geometry import rotation_angle
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt = read_csv(paths["gt"])
+    Tw, qw = _roll_flip(gt.T_camera_shaft[0], gt.q[0])
+    monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: CoarseResult(Tw, qw, 1e-3, 0.95, 1, 0.0, None))
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    ms = MaskSource(paths["masks"])
+    cfg = trk.TrackConfig(twin_frames=6)
+    roll = lambda est, i: np.degrees(rotation_angle(est.T_camera_shaft[i][:3, :3], gt.T_camera_shaft[i][:3, :3]))
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 9), lambda i: ms[i], tmp_path / "k.csv", cfg)
+    est = read_csv(tmp_path / "k.csv")
+    assert list(est.frame) == list(range(9))
+    assert max(roll(est, i) for i in range(9)) < 10.0          # every row, the held-back ones included
+    off = trk.TrackConfig(twin_frames=0)                        # without the twin: the wrong answer stays
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 4), lambda i: ms[i], tmp_path / "o.csv", off)
+    assert roll(read_csv(tmp_path / "o.csv"), 0) > 150.0
