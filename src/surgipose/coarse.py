@@ -108,7 +108,7 @@ def mask_geometry(mask: np.ndarray, with_band: bool = False):
         if db[1] > db[0]:
             ax, s = -ax, -s
     far = c + ax * np.percentile(s, 99.7)
-    width, band_c = _band_width(pts, c, ax)
+    edge = None
     if border.any():
         # the shaft's image direction from the half of the mask nearest its entry into the image
         # (the wrist and jaws bias a whole-mask principal axis)
@@ -120,11 +120,12 @@ def mask_geometry(mask: np.ndarray, with_band: bool = False):
             _, _, Vn = np.linalg.svd(Xn[:: max(1, len(Xn) // 5000)], full_matrices=False)
             ax = Vn[0] if Vn[0] @ (far - entry) > 0 else -Vn[0]
             c = pts[near].mean(0)
-            width, band_c = _band_width(pts, c, ax)
             edge = _shaft_edge_line(mask, entry, float(dist.max()), ax)
-            if edge is not None:             # the shaft's edges: not biased where the border clips it
-                c, ax, width = edge          # the width measured on the shaft itself, not on the wrist
-                band_c = c
+    if edge is not None:                     # the shaft's edges: not biased where the border clips it
+        c, ax, width = edge                  # the width measured on the shaft itself, not on the wrist
+        band_c = c
+    else:
+        width, band_c = _band_width(pts, c, ax)
     return (far, ax, max(width, 2.0), c) + ((band_c,) if with_band else ())
 
 
@@ -144,8 +145,9 @@ def _band_width(pts: np.ndarray, c: np.ndarray, ax: np.ndarray):
 def _shaft_edge_line(mask: np.ndarray, entry: np.ndarray, reach: float, guess: np.ndarray):
     """The shaft's image centre line from its two silhouette edges near its entry into the image
     (contour points off the image border within half the mask's reach of the entry) -> (point, unit
-    direction along ``guess``, the shaft's width there in px) or None.  A principal axis of the mask pixels leans toward the image
-    border wherever the border clips the shaft obliquely (25 deg in one test view)."""
+    direction along ``guess``, the shaft's width there in px) or None.  A principal axis of the mask
+    pixels leans toward the image border wherever the border clips the shaft obliquely (25 deg in one
+    test view)."""
     import cv2
 
     H, W = mask.shape
@@ -212,7 +214,7 @@ def line_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
             for y in np.radians(cfg.line_yaw_deg) for j in np.radians(cfg.line_jaw_deg)]
     qs_w = np.array([q for q in qs_w if model.spec.limits.contains(q)])
     tips = model.fk_numpy(qs_w)["tooltip"][:, :3, 3]              # (J, 3) tool tip in the shaft frame
-    Ts, qs = [], []
+    Ts, qs, tip_z = [], [], []
     z_band = f * 2 * model.shaft_radius / width
     pb = c + ((band - c) @ ax) * ax                      # the width's point on the shaft line
     for zf in cfg.line_depth_factors:
@@ -235,8 +237,8 @@ def line_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
                 T[:, 3, 3] = 1.0
                 Ts.append(T)
                 qs.append(qs_w)
-    Ts, qs = np.concatenate(Ts), np.concatenate(qs)
-    tip_z = np.einsum("bij,bj->bi", Ts[:, :3, :3], np.tile(tips, (len(Ts) // len(tips), 1)))[:, 2] + Ts[:, 2, 3]
+                tip_z.append(P0[:, 2] + s_ * d[2])
+    Ts, qs, tip_z = np.concatenate(Ts), np.concatenate(qs), np.concatenate(tip_z)
     keep = (Ts[:, 2, 3] > 0.01) & (tip_z > 0.01)
     return Ts[keep], qs[keep]
 
@@ -308,7 +310,7 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
                                      cfg.score_size, dtype)
         scores = score(renderer, obs, K, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), sw).numpy()
         refined = []
-        if cfg.batch_n > 0 and hasattr(renderer, "gauss_newton_batch"):
+        if cfg.batch_n > 0 and getattr(renderer, "has_gauss_newton", False):
             # batched Levenberg-Marquardt on the best few of every shaft-direction / depth cell: a
             # good hypothesis in the right cell can score worse than thousands of wrong ones
             sel = _stratified(Ts, scores, cfg.batch_per_cell, cfg.batch_n)

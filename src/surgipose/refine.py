@@ -405,7 +405,7 @@ def refine_lm_batch(renderer, model, K, obs, T0, q0, cfg: LMConfig | None = None
     get cost inf.  The coarse estimator uses it to widen the basin of many hypotheses cheaply."""
     from .geometry import rotvec_to_matrix
 
-    if not hasattr(renderer, "gauss_newton_batch"):
+    if not (getattr(renderer, "has_gauss_newton", False) and hasattr(renderer, "gauss_newton_batch")):
         raise RefineError(f"{type(renderer).__name__} has no batched Gauss-Newton kernel")
     cfg = cfg or LMConfig()
     views = []

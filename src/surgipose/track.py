@@ -43,6 +43,7 @@ class TrackConfig:
                                        # for this many frames and the lower summed cost wins (0: off); those rows
                                        # are written when it is decided
     twin_gain: float = 0.9             # ... the twin replaces the track when its summed cost is below twin_gain x the track's
+    twin_usual_factor: float = 1.5     # ... and its mean cost at most this x the recent tracked frames' median
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
     min_mask_px: int = 30
@@ -181,7 +182,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             if twin is not None and len(twin["rows"]) >= cfg.twin_frames:
                 usual = twin["usual"]
                 if (twin["cost"] < cfg.twin_gain * twin["main"]         # the twin explains these frames better
-                        and (usual is None or twin["cost"] <= 1.5 * usual * len(twin["rows"]))):   # and tracks well
+                        and (usual is None                                    # and tracks well
+                             or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"]))):
                     for k, tw in twin["rows"]:
                         r = pending[k]
                         r.update(KinematicsTable.from_states(model, [r["frame"]], [r["time_s"]], tw[1][None],
@@ -216,7 +218,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
          usual_cost: float | None = None, no_coarse: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
-    ``no_coarse``: never fall back to the coarse estimator (a frame it would take is "lost").
+    ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
+    suspect fit is returned as it is).
     ``mode``: how ``fine`` is used ("hybrid" | "exact", see :class:`TrackConfig`); None: not at all.
     ``search``: in "exact" mode, the search model's own fit of the previous frame (or None).
     ``usual_cost``: what recent tracked frames cost (a re-initialisation far above it is "lost")."""
@@ -226,13 +229,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     views = None
 
     def finish(T, q, it0):
-        """The last LM through the fine renderer -> (T, q, cost, iou, its) or None."""
-        k, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
-        r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.as_tensor(T), torch.as_tensor(q), lm)
-        if not r.ok[0]:
-            return None
-        return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
-                float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
+        return _finish(fine, model, views, T, q, it0, cfg, mode)
 
     tracked = None
     search_out = None
@@ -326,9 +323,20 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
 
 
+def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
+    """The last LM of a frame, through the fine renderer ("hybrid": ``cfg.fine_lm`` on the distal
+    crop; "exact": ``cfg.exact_lm`` on both) -> (T, q, cost, iou, its) or None."""
+    k, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
+    r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.as_tensor(T), torch.as_tensor(q), lm)
+    if not r.ok[0]:
+        return None
+    return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
+            float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
+
+
 def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode):
     """The roll twin of a re-initialised state, refined on the same frame like the state itself
-    (the same crops and final step) -> the twin record the tracker follows, or None."""
+    (the search model's LM, then the same final step) -> the twin record the tracker follows, or None."""
     T2, q2 = _roll_flip(T, q)
     views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size)
     r = refine_lm(renderer, model, views[0], views[1], torch.tensor(T2), torch.tensor(q2), cfg.lm)
@@ -336,13 +344,13 @@ def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mod
         return None
     S = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
     if fine is not None and mode is not None:
-        k, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
-        r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.tensor(S[0]), torch.tensor(S[1]), lm)
-        if not r.ok[0]:
+        first = _finish(fine, model, views, *S, 0, cfg, mode)
+        if first is None:
             return None
-    st = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
-    return {"prev": st, "vel": None, "search": S if mode == "exact" else None, "gap": False, "cost": 0.0,
-            "main": 0.0, "rows": [], "first": (*st, float(r.loss[0]), float(r.terms["hard_iou"][0]))}
+    else:
+        first = (*S, float(r.loss[0]), float(r.terms["hard_iou"][0]))
+    return {"prev": first[:2], "vel": None, "search": S if mode == "exact" else None, "gap": False, "cost": 0.0,
+            "main": 0.0, "rows": [], "first": first[:4]}
 
 
 def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg: TrackConfig):

@@ -14,6 +14,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -232,19 +234,19 @@ def refine_primitives(model: ToolModel, prims: PrimitiveSet, n_views: int = 48, 
     else:
         raster = render_torch
 
-    def iou_loss():
+    area = targets.sum((1, 2)).clamp_min(1.0)
+
+    def silhouette_loss():
         ac = (T_cl[..., :3, :3] @ a[None, :, :, None])[..., 0] + T_cl[..., :3, 3]
         bc = (T_cl[..., :3, :3] @ b[None, :, :, None])[..., 0] + T_cl[..., :3, 3]
         ra, rb = lra.exp().expand(len(Ks), -1), lrb.exp().expand(len(Ks), -1)
         al, *_ = raster(ac, bc, ra, rb, Ks, f, color, part, size, size, sigma_px, 5e-4)
         return (((al - targets) ** 2).sum((1, 2)) / area).mean()
 
-    area = targets.sum((1, 2)).clamp_min(1.0)
-
     hist = []
     for it in range(iters):
         opt.zero_grad()
-        loss = iou_loss()
+        loss = silhouette_loss()
         loss.backward()
         opt.step()
         for g in opt.param_groups:
@@ -273,9 +275,6 @@ def get_primitives(model: ToolModel, use_cache: bool = True, refine: bool = True
     prims = initial_primitives(model)
     info = {}
     if refine:
-        import sys
-        import time
-
         t0 = time.perf_counter()
         print(f"surgipose: fitting the round-cone search model of '{model.name}' to its meshes (once; cached in "
               f"{path.parent})", file=sys.stderr, flush=True)
