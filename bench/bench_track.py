@@ -1,7 +1,8 @@
 """Tracking benchmark on the project's synthetic videos: ADE / FDE / depth bias / joint errors /
 within 5 mm & 5 deg and fps per configuration.  Run:
     MUJOCO_GL=egl .venv/bin/python bench/bench_track.py [--frames 60] [--tool URDF] [--init coarse|gt]
-``--init gt`` starts the first frame from the ground truth (an oracle, to measure the tracker alone);
+``twin_5``: frames not within 5 mm / 5 deg of the truth but of its 180-degree roll twin (the same
+silhouette; see :func:`surgipose.joints.roll_twin`).  ``--init gt`` starts the first frame from the ground truth (an oracle, to measure the tracker alone);
 the default starts from the coarse estimator, as `surgipose track` does."""
 import argparse
 import os
@@ -49,7 +50,7 @@ def main():
     renderer = PrimitiveRenderer(model, get_primitives(model))
     fine = MeshRenderer(model) if a.fine == "mesh" else None
     cam = Camera.default()
-    hdr = ["trajectory", "masks", "ADE_mm", "FDE_mm", "z_mean_mm", "pitch_deg", "yaw_deg", "jaw_deg", "within_5", "reinit", "lost",
+    hdr = ["trajectory", "masks", "ADE_mm", "FDE_mm", "z_mean_mm", "pitch_deg", "yaw_deg", "jaw_deg", "within_5", "twin_5", "reinit", "lost",
            "fps_total", "fps_median"]
     print(f"tool {model.name}, {a.frames} frames 640x480, init={a.init}, per-frame method={a.method}, fine={a.fine}")
     print(" ".join(f"{h:>12}" for h in hdr))
@@ -89,7 +90,7 @@ def main():
                 sc = summ["status_counts"]
                 ms_frame = summ["ms_per_frame_median"]
                 row = [traj, mk, r["ade_mm"], r["fde_mm"], r["error_z_mean_mm"], r["wrist_pitch_mae_deg"],
-                       r["wrist_yaw_mae_deg"], r["jaw_mae_deg"], r["within_5mm_5deg_fraction"], sc["reinitialised"],
+                       r["wrist_yaw_mae_deg"], r["jaw_mae_deg"], r["within_5mm_5deg_fraction"], r["twin_5mm_5deg_fraction"], sc["reinitialised"],
                        sc["lost"], len(frames) / dt, 1e3 / ms_frame]
                 print(" ".join(f"{v:>12.2f}" if isinstance(v, float) else f"{v!s:>12}" for v in row), flush=True)
 

@@ -451,3 +451,21 @@ def test_synthetic_gt_video_evaluates_to_zero(builtin_tool, tmp_path, capsys):
     rc, out, err = _cli(["evaluate", pred_p, gt_p, "--json", js], capsys)
     r = json.loads(js.read_text())
     assert rc == 0 and r["ade_mm"] == pytest.approx(1.0, abs=1e-9) and r["error_z_mean_mm"] == pytest.approx(1.0)
+
+
+def test_roll_twin_estimates_are_counted_as_twins_not_within(builtin_tool, gt_states, gt):
+    from surgipose.joints import roll_twin
+
+    T, q = gt_states
+    Tw, qw = roll_twin(T, q)
+    T2, q2 = T.copy(), q.copy()
+    T2[:15], q2[:15] = Tw[:15], qw[:15]                    # the first 15 frames are the truth's twin
+    pf = per_frame_errors(_table(builtin_tool, T2, q2), gt, builtin_tool)
+    r = evaluate(_table(builtin_tool, T2, q2), gt, builtin_tool)
+    np.testing.assert_allclose(pf["twin_pos_err_mm"][:15], 0.0, atol=1e-9)
+    np.testing.assert_allclose(pf["twin_rot_err_deg"][:15], 0.0, atol=1e-5)
+    assert (pf["rot_err_deg"][:15] > 90).all()             # the twin's tip frame is turned over
+    assert r["within_5mm_5deg_count"] == N - 15
+    assert r["twin_5mm_5deg_count"] == 15 and r["twin_5mm_5deg_fraction"] == pytest.approx(15 / N)
+    self_r = evaluate(gt, gt, builtin_tool)
+    assert self_r["twin_5mm_5deg_count"] == 0              # within the truth is never also counted as a twin

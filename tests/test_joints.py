@@ -147,3 +147,26 @@ def test_custom_limits():
     assert not LIM.contains(q_dvrk_to_model(np.array([0.9, 0.4, -0.6])))
     assert not lim.contains(q_dvrk_to_model(np.array([0.0, 0.6, 0.0])))
     assert math.isclose(lim.as_degrees()["yaw"][1], math.degrees(0.5))
+
+
+def test_roll_twin_is_an_involution_rolled_half_a_turn_with_pitch_and_yaw_negated():
+    from surgipose.joints import q_model_to_dvrk, roll_twin
+
+    rng = np.random.default_rng(3)
+    T = np.tile(np.eye(4), (5, 1, 1))
+    R = np.linalg.qr(rng.normal(size=(5, 3, 3)))[0]
+    T[:, :3, :3] = R * np.sign(np.linalg.det(R))[:, None, None]           # random proper rotations
+    T[:, :3, 3] = rng.normal(size=(5, 3))
+    q = q_dvrk_to_model(rng.uniform(-0.5, 0.5, (5, 3)))
+    Tw, qw = roll_twin(T, q)
+    np.testing.assert_allclose(Tw[:, :3, 2], T[:, :3, 2], atol=1e-12)      # same shaft axis and origin
+    np.testing.assert_allclose(Tw[:, :3, 3], T[:, :3, 3], atol=1e-12)
+    np.testing.assert_allclose(Tw[:, :3, 0], -T[:, :3, 0], atol=1e-12)     # x turned over
+    d, dw = q_model_to_dvrk(q), q_model_to_dvrk(qw)
+    np.testing.assert_allclose(dw, d * np.array([-1, -1, 1]), atol=1e-12)
+    T2, q2 = roll_twin(Tw, qw)
+    np.testing.assert_allclose(T2, T, atol=1e-12)
+    np.testing.assert_allclose(q2, q, atol=1e-12)
+    T1, q1 = roll_twin(T[0], q[0])                                         # unbatched
+    np.testing.assert_allclose(T1, Tw[0])
+    np.testing.assert_allclose(q1, qw[0])

@@ -250,3 +250,18 @@ def test_dvrk_lnd_mesh_matches_mujoco():
             a = (_render(r, T, q, K, 128).alpha[0].numpy() > 0.5) & v
             mm = (obs.mask.numpy() > 0.5) & v
             assert (a & mm).sum() / (a | mm).sum() > 0.985
+
+
+def test_cached_kinematics_of_the_last_state_never_leak_into_another(tool, mesh):
+    """Two crops of one state reuse its FK; a different pose or joints must not."""
+    views = random_views(tool, 3, 64, seed=11)
+    args = lambda m: (m, None, np.ones(m.shape), 0.1, 0.0, True)
+    target = np.zeros((64, 64))
+    fresh = lambda T, q, K: MeshRenderer(tool, mesh.meshes).gauss_newton(T, q, K, *args(target))
+    seq = [views[0], (views[0][0], views[0][1], views[1][2]), views[1],
+           (views[1][0], views[2][1], views[1][2]), views[0]]             # same state new K; new joints only
+    for T, q, K in seq:
+        a = mesh.gauss_newton(T, q, K, *args(target))
+        b = fresh(T, q, K)
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(a[3], b[3])

@@ -203,7 +203,8 @@ def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tm
     twin silhouette); following both for twin_frames frames, the truth's track costs less and its
     states replace the held-back rows."""
     import surgipose.track as trk
-    from surgipose.coarse import CoarseResult, _roll_flip
+    from surgipose.coarse import CoarseResult
+    from surgipose.joints import roll_twin
     from surgipose.geometry import rotation_angle
     from surgipose.masks import MaskSource
     from surgipose.render.fit import get_primitives
@@ -213,7 +214,7 @@ def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tm
 
     cam, paths = video
     gt = read_csv(paths["gt"])
-    Tw, qw = _roll_flip(gt.T_camera_shaft[0], gt.q[0])
+    Tw, qw = roll_twin(gt.T_camera_shaft[0], gt.q[0])
     monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: CoarseResult(Tw, qw, 1e-3, 0.95, 1, 0.0, None))
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
     ms = MaskSource(paths["masks"])

@@ -27,7 +27,7 @@ import torch
 from .camera import Camera
 from .crop import make_observation, make_views
 from .geometry import rotvec_to_matrix
-from .joints import q_dvrk_to_model, q_model_to_dvrk
+from .joints import q_dvrk_to_model, roll_twin
 from .objective import LossWeights, loss_terms, total_loss
 from .refine import LMConfig, RefineConfig, refine, refine_lm, refine_lm_batch
 from .render.base import RenderSettings
@@ -336,7 +336,7 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
         best = refined[0]
         obs_j, K_j, _ = make_observation(camera, mask, img_s, win, cfg.joint_size, dtype)
         for T, q, _, _ in refined[: cfg.joint_search_k]:
-            cand = _joint_search(renderer, model, K_j, obs_j, T, q, cfg, sw) + [_roll_flip(T, q)]
+            cand = _joint_search(renderer, model, K_j, obs_j, T, q, cfg, sw) + [roll_twin(T, q)]
             b = _polish(renderer, model, Ks, views, cand, lm)
             if b is not None:
                 finalists.append(b)
@@ -361,7 +361,7 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
             best = b
         if cfg.mode != "paper":      # the wrist / jaw grid again, scored by the exact model
             T, q = best[:2]
-            cand = _joint_search(fine, model, K_j, obs_j, T, q, cfg, sw) + [_roll_flip(T, q)]
+            cand = _joint_search(fine, model, K_j, obs_j, T, q, cfg, sw) + [roll_twin(T, q)]
             b = _polish(fine, model, Ks, views, cand, LMConfig(max_iters=cfg.fine_lm_iters))
             if b is not None and b[2] < best[2]:
                 best = b
@@ -433,15 +433,6 @@ def pitch_swaps(model, T, q, deltas) -> list:
         G[:3, 3] = o - G[:3, :3] @ o
         out.append((T @ G, qn))
     return out
-
-
-def _roll_flip(T, q):
-    """The near-symmetric twin of a state: rolled 180 deg about the shaft with wrist pitch and yaw
-    negated (the same silhouette but for the one-sided pin heads and the jaw order)."""
-    Tf = T.copy()
-    Tf[:3, :3] = T[:3, :3] @ rotvec_to_matrix([0.0, 0.0, math.pi])
-    p, y, j = q_model_to_dvrk(q)
-    return Tf, q_dvrk_to_model(np.array([-p, -y, j]))
 
 
 def _joint_grid_scores(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):

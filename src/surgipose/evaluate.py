@@ -16,6 +16,9 @@ Metrics (all errors are estimate - truth; positions in the OpenCV camera frame):
   ``T_camera_shaft``);
 * joints: wrist pitch, wrist yaw and jaw (dVRK values) absolute error, mean (MAE) and median;
 * ``within_5mm_5deg_fraction``: evaluated frames with tip error <= 5 mm and tool-tip rotation error <= 5 deg;
+  ``twin_5mm_5deg_fraction``: frames that are not, but are that close to the truth's roll twin
+  (:func:`surgipose.joints.roll_twin`: rolled 180 deg about the shaft, pitch and yaw negated -- the
+  same silhouette for a near-symmetric tool), i.e. the failures a silhouette cannot decide;
 * ADD (SurgRIPE): mean distance between the tool-model surface points (:func:`add_model_points`: surface
   samples of :meth:`ToolModel.model_points`, the shaft cut to its distal 10 mm so that the arbitrary
   length of a shaft mesh does not dominate) placed by the full articulated FK from ``T_camera_shaft`` and
@@ -40,7 +43,7 @@ import numpy as np
 
 from .errors import SurgiposeError
 from .geometry import np_invert, rotation_angle
-from .joints import DVRK_NAMES
+from .joints import DVRK_NAMES, roll_twin
 from .table import KinematicsTable
 
 WITHIN_MM = 5.0
@@ -156,7 +159,7 @@ def per_frame_errors(pred: KinematicsTable, gt: KinematicsTable, model=None, cam
     out = {
         "frame": frames.astype(int), "time_s": gt.time_s[g_rows] if n else np.zeros(0), "state": state,
         "valid": valid, "pos_err_mm": nanv(), "axis_err_mm": nanv(3), "rot_err_deg": nanv(),
-        "shaft_err_deg": nanv(), "joint_err_deg": nanv(3), "add_mm": nanv(), "reproj_px": nanv(),
+        "shaft_err_deg": nanv(), "twin_pos_err_mm": nanv(), "twin_rot_err_deg": nanv(), "joint_err_deg": nanv(3), "add_mm": nanv(), "reproj_px": nanv(),
         "shape_err_mm": nanv(), "shape_rot_err_deg": nanv(), "p_pred_mm": nanv(3),
         "p_gt_mm": gt.T_camera_tooltip[g_rows, :3, 3] * 1e3 if n else nanv(3),
         "dvrk_pred_deg": nanv(3), "dvrk_gt_deg": np.degrees(gt.dvrk[g_rows]) if n else nanv(3),
@@ -181,6 +184,10 @@ def per_frame_errors(pred: KinematicsTable, gt: KinematicsTable, model=None, cam
     out["shaft_err_deg"][v] = np.degrees(_angle_between(Sp[:, :3, 2], Sg[:, :3, 2]))
     ok_s = np.isfinite(Sg[:, :3, :4]).all((1, 2)) & np.isfinite(Sp[:, :3, :4]).all((1, 2))
     if ok_s.any():
+        Sw, qw = roll_twin(Sg[ok_s], gt.q[g][ok_s])
+        Tw = Sw @ model.fk_numpy(qw)["tooltip"].reshape(-1, 4, 4)
+        out["twin_pos_err_mm"][v[ok_s]] = np.linalg.norm(Tp[ok_s, :3, 3] - Tw[:, :3, 3], axis=1) * 1e3
+        out["twin_rot_err_deg"][v[ok_s]] = np.degrees(rotation_angle(Tw[:, :3, :3], Tp[ok_s, :3, :3]))
         pts = add_model_points(model, add_points)
         Pg = _model_points_camera(model, pts, Sg[ok_s], gt.q[g][ok_s])
         Pp = _model_points_camera(model, pts, Sp[ok_s], pred.q[p][ok_s])
@@ -265,6 +272,10 @@ def summarize(pf: dict) -> dict:
         (np.nan_to_num(pf["rot_err_deg"], nan=np.inf) <= WITHIN_DEG)
     r["within_5mm_5deg_count"] = int(within.sum())
     r["within_5mm_5deg_fraction"] = frac(int(within.sum()))
+    twin = valid & ~within & (np.nan_to_num(pf["twin_pos_err_mm"], nan=np.inf) <= WITHIN_MM) & \
+        (np.nan_to_num(pf["twin_rot_err_deg"], nan=np.inf) <= WITHIN_DEG)
+    r["twin_5mm_5deg_count"] = int(twin.sum())
+    r["twin_5mm_5deg_fraction"] = frac(int(twin.sum()))
     add = pf["add_mm"]
     r["add_threshold_mm"] = _f(pf["add_threshold_mm"])
     r["add_n"] = int(np.isfinite(add).sum())

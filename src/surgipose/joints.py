@@ -23,6 +23,19 @@ JOINT_NAMES = ("wrist_pitch", "jaw_1", "jaw_2")
 DVRK_NAMES = ("wrist_pitch", "wrist_yaw", "jaw")
 
 
+def roll_twin(T_camera_shaft, q):
+    """The near-symmetric twin of tool states: rolled 180 deg about the shaft with wrist pitch and yaw
+    negated.  The Large Needle Driver's silhouette is the same but for the one-sided pin heads and
+    the jaw order, so a silhouette fit cannot tell the two apart.  (4, 4), (3,) or batched
+    (N, 4, 4), (N, 3) numpy -> the same shapes."""
+    T = np.array(T_camera_shaft, dtype=float)
+    qq = np.array(q, dtype=float)
+    Rz = np.diag([-1.0, -1.0, 1.0])          # 180 deg about the shaft (+z)
+    T[..., :3, :3] = T[..., :3, :3] @ Rz
+    p, y, j = model_to_dvrk(qq[..., 0], qq[..., 1], qq[..., 2])
+    return T, np.stack(dvrk_to_model(-p, -y, j), axis=-1)
+
+
 def dvrk_to_model(pitch, yaw, jaw):
     """dVRK (pitch, yaw, jaw) -> model (wrist_pitch, jaw_1, jaw_2); works on floats, numpy, torch."""
     return pitch, yaw + jaw / 2.0, yaw - jaw / 2.0

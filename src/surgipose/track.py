@@ -16,9 +16,10 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .coarse import CoarseConfig, _roll_flip, coarse_estimate, joint_recheck
+from .coarse import CoarseConfig, coarse_estimate, joint_recheck
 from .crop import make_views
 from .geometry import rotation_angle
+from .joints import roll_twin
 from .objective import hard_iou
 from .refine import LMConfig, RefineConfig, RefineError, refine, refine_lm
 from .table import STATUSES, KinematicsTable, TableWriter, read_csv, truncate_incomplete
@@ -37,7 +38,7 @@ class TrackConfig:
                                        # a re-initialisation costing more than that, or more than
                                        # lost_factor x the recent tracked frames' median cost, is "lost"
     recent_floor: float = 5e-4         # ... that median taken as at least this
-    joint_recheck_every: int = 5       # frames between wrist / jaw searches at the tracked pose (0: never)
+    joint_recheck_every: int = 10      # frames between wrist / jaw searches at the tracked pose (0: never)
     joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
     twin_frames: int = 10              # after a re-initialisation the 180-degree roll twin is tracked beside it
                                        # for this many frames and the lower summed cost wins (0: off); those rows
@@ -49,7 +50,8 @@ class TrackConfig:
     min_mask_px: int = 30
     use_rgb: bool = True
     method: str = "lm"                 # per-frame refinement: "lm" (Levenberg-Marquardt) or "adam"
-    lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01))   # joints held where unseen
+    lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01, tol=1e-2))   # joints held where unseen;
+                                       # a step that gains under 1 % ends the LM
     # with an exact (fine) renderer, how each frame is refined ("auto": "hybrid" when the search model
     # matches the exact one to ``agreement_min`` silhouette IoU, as the built-in tool's cones do, else "exact"):
     #   hybrid: ``lm`` through the search renderer (its soft edges: a wide basin), then ``fine_lm``
@@ -60,7 +62,7 @@ class TrackConfig:
     fine_mode: str = "auto"
     agreement_min: float = 0.97
     fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=1, w_prior_q=0.01))
-    exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01))
+    exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01, tol=1e-2))
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
@@ -148,8 +150,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 if T is not None and status != "lost":
                     prev = (T, q)
                     prev_ok = idx
-                if twin is not None and status in ("tracked", "reinitialised") and not ran:
-                    # the twin follows its own track through the same frame (no coarse fallback)
+                if twin is not None and status == "tracked":
+                    # the twin follows its own track through the same frame (no coarse fallback; also
+                    # where the coarse estimator was tried and the track stood)
                     tw = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, twin["prev"],
                               twin["vel"] if not twin["gap"] else None, cfg, False, stage, False, fine, mode,
                               twin["search"] if not twin["gap"] else None, None, no_coarse=True)
@@ -297,7 +300,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             if b is not None:
                 T, q, loss, iou = b[:4]
             if prev is not None:     # continuity breaks the near tie of the 180-degree roll twin
-                tw = finish(*_roll_flip(T, q), 0)
+                tw = finish(*roll_twin(T, q), 0)
                 if (tw is not None and tw[2] <= cfg.twin_tie * loss and tw[3] >= cfg.min_iou
                         and rotation_angle(tw[0][:3, :3], prev[0][:3, :3]) < rotation_angle(T[:3, :3], prev[0][:3, :3])):
                     T, q, loss, iou = tw[:4]
@@ -337,7 +340,7 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
 def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode):
     """The roll twin of a re-initialised state, refined on the same frame like the state itself
     (the search model's LM, then the same final step) -> the twin record the tracker follows, or None."""
-    T2, q2 = _roll_flip(T, q)
+    T2, q2 = roll_twin(T, q)
     views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size)
     r = refine_lm(renderer, model, views[0], views[1], torch.tensor(T2), torch.tensor(q2), cfg.lm)
     if not r.ok[0]:

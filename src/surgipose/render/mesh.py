@@ -167,13 +167,15 @@ class MeshRenderer:
             raise ValueError("supersample must be >= 1")
         self.S = int(supersample)
         self.backend = "mesh"
+        self._memo = None
         if meshes is None:
             self._cull_open_links()
 
-    def _cull_open_links(self, n_views: int = 16, size: int = 96, tol_px: float = 0.05):
-        """Back-face culling for the links that are not closed surfaces but whose silhouette it does not
-        change (CAD meshes with outward normals and small openings, e.g. the dvrk_model wrist and
-        jaws), checked on ``n_views`` random close views; it halves their rasterisation."""
+    def _cull_open_links(self, n_views: int = 16, size: int = 96, tol: float = 5e-4):
+        """Back-face culling for the links that are not closed surfaces but whose silhouette it barely
+        changes (CAD meshes with outward normals and small openings, e.g. the dvrk_model wrist, jaws
+        and shaft): coverage within ``tol`` of the silhouette area in each of ``n_views`` random close
+        views.  It halves their rasterisation."""
         from .fit import random_views
 
         ms = self.meshes
@@ -188,7 +190,7 @@ class MeshRenderer:
                               for T, q, K in random_views(self.model, n_views, size, seed=1)]
             base = [self.render(T, q, K, (size, size), st).alpha for T, q, K in views]
             ms.face_cull[sel] = 1
-            if any(float((self.render(T, q, K, (size, size), st).alpha - a).abs().sum()) > tol_px
+            if any(float((self.render(T, q, K, (size, size), st).alpha - a).abs().sum()) > tol * max(float(a.sum()), 1.0)
                    for (T, q, K), a in zip(views, base)):
                 ms.face_cull[sel] = 0
 
@@ -199,12 +201,17 @@ class MeshRenderer:
         x = [omega, dt, dq] of :func:`surgipose.refine.refine_lm` (R = Exp(omega) R0, t = t0 + dt),
         and which chunks may be seen in the H x W crop."""
         ms = self.meshes
-        T_sl, screws = self.model.fk_links_jac(q[None], ms.links)
+        key = (T.tobytes(), q.tobytes())
+        if self._memo is not None and self._memo[0] == key:     # the other crop of the same state
+            T_sl, tw = self._memo[1]
+        else:
+            T_sl, screws = self.model.fk_links_jac(q[None], ms.links)
+            tw = ToolModel.increment_twists(T[:3, :3], T[:3, 3], screws, len(ms.links))
+            self._memo = (key, (T_sl, tw))
         Tcl = np.ascontiguousarray((T @ T_sl[0])[:, :3, :])
         X = np.empty((len(ms.verts), 3))
         uvz = np.empty_like(X)
         mk.transform(ms.verts, ms.vlink, Tcl, np.ascontiguousarray(K), X, uvz)
-        tw = ToolModel.increment_twists(T[:3, :3], T[:3, 3], screws, len(ms.links))
         return X, uvz, tw, ms.visible_chunks(Tcl, K, H, W)
 
     def _raster(self, uvz, vis, H, W, full):
