@@ -23,6 +23,7 @@ from surgipose.synth.video import render_video
 from surgipose.table import read_csv
 from surgipose.tool import load_tool
 from surgipose.render.mesh import MeshRenderer
+from surgipose.smooth import SmoothConfig, smooth_table
 from surgipose.track import TrackConfig, track_frames
 from surgipose.videoread import iter_frames
 
@@ -42,6 +43,8 @@ def main():
                     help="paper: the seed's configuration (3x3x36 coarse, SSIM+MSE Adam, <= 10 iterations per frame)")
     ap.add_argument("--joint-prior", type=float, default=None,
                     help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
+    ap.add_argument("--smooth", type=int, default=5,
+                    help="also report the running-median smoothed trajectory of this many frames (rows '+medN'; 0: off)")
     ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
                     help="renderer of the refinements: the exact mesh (default) or the search renderer's cones")
     a = ap.parse_args()
@@ -86,13 +89,18 @@ def main():
                 summ = track_frames(renderer, model, cam, frames, lambda i: ms[i], out, cfg, initial=prev,
                                     fine=fine)
                 dt = time.perf_counter() - t0
-                r = evaluate(read_csv(out), gt, model=model)
+                est = read_csv(out)
                 sc = summ["status_counts"]
                 ms_frame = summ["ms_per_frame_median"]
-                row = [traj, mk, r["ade_mm"], r["fde_mm"], r["error_z_mean_mm"], r["wrist_pitch_mae_deg"],
-                       r["wrist_yaw_mae_deg"], r["jaw_mae_deg"], r["within_5mm_5deg_fraction"], r["twin_5mm_5deg_fraction"], sc["reinitialised"],
-                       sc["lost"], len(frames) / dt, 1e3 / ms_frame]
-                print(" ".join(f"{v:>12.2f}" if isinstance(v, float) else f"{v!s:>12}" for v in row), flush=True)
+                runs = [(mk, est)]
+                if a.smooth > 1:
+                    runs.append((f"{mk}+med{a.smooth}", smooth_table(est, model, SmoothConfig(a.smooth))))
+                for label, tab in runs:
+                    r = evaluate(tab, gt, model=model)
+                    row = [traj, label, r["ade_mm"], r["fde_mm"], r["error_z_mean_mm"], r["wrist_pitch_mae_deg"],
+                           r["wrist_yaw_mae_deg"], r["jaw_mae_deg"], r["within_5mm_5deg_fraction"],
+                           r["twin_5mm_5deg_fraction"], sc["reinitialised"], sc["lost"], len(frames) / dt, 1e3 / ms_frame]
+                    print(" ".join(f"{v:>12.2f}" if isinstance(v, float) else f"{v!s:>12}" for v in row), flush=True)
 
 
 if __name__ == "__main__":

@@ -81,6 +81,16 @@ def test_track_cli_rejects_mismatched_camera(tmp_path, video, capsys):
     assert rc == 2 and len(err) == 1 and "640x480" in err[0]
 
 
+def test_track_cli_rejects_an_even_smoothing_window_before_tracking(tmp_path, video, capsys):
+    from surgipose.cli import main
+
+    cam, paths = video
+    rc = main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
+               "--out", str(tmp_path / "o"), "--smooth", "4"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--smooth 4" in err[0] and not (tmp_path / "o").exists()
+
+
 def test_overlay_video_and_trajectory_plot(tmp_path, builtin_tool, video):
     from surgipose.overlay import write_overlay, write_trajectory_plot
     from surgipose.render.fit import get_primitives
@@ -136,6 +146,11 @@ def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_to
 
     summ = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summ["status_counts"]["no_mask"] == 30 and set(summ["seconds_per_stage"]) >= {"decode", "optimise"}
+    sm = read_csv(tmp_path / "o" / "kinematics_smoothed.csv")          # --smooth 5 by default
+    assert list(sm.frame) == list(est.frame) and list(sm.extras["status"]) == st
+    assert np.isnan(sm.T_camera_tooltip[10:40]).all() and summ["smoothed"]["window_frames"] == 5
+    tip_s = np.linalg.norm(sm.T_camera_tooltip[41:, :3, 3] - gt.T_camera_tooltip[41:, :3, 3], axis=1) * 1e3
+    assert np.median(tip_s) < 3.0
 
     # a truncated video (index at the front, data cut): the frames read are tracked and kept
     import av

@@ -32,7 +32,9 @@ class TrackConfig:
     min_iou: float = 0.8               # hard IoU in the distal crop; below: re-initialise (coarse)
     max_cost: float = 0.003            # fit cost above which the frame is suspect (a wrong basin fits the
                                        # silhouette but not the details): the coarse estimator is tried
-    recheck_every: int = 15            # ... at most this often, and its answer kept only if it fits better
+    recheck_every: int = 15            # ... at most this often, and its answer kept only if it fits better;
+    recheck_max: int = 240             # each re-check the track survives doubles that gap, up to this
+                                       # (a noisy video is suspect all along; a re-initialisation resets it)
     suspect_factor: float = 2.0        # ... or above this x the recent tracked frames' median cost (when higher)
     lost_factor: float = 4.0           # a cost above lost_factor x max_cost is re-checked on every frame;
                                        # a re-initialisation costing more than that, or more than
@@ -108,6 +110,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     search = None        # "exact" mode: the search model's own state at prev_ok
     recent = []          # costs of the last tracked frames (what this video's fits usually cost)
     last_coarse = last_joint = -10**9
+    recheck_gap = cfg.recheck_every
+    was_suspect = False  # the last frame's fit was suspect (the next one is not excused)
     twin = None          # the 180-degree roll twin followed beside a fresh re-initialisation
     pending = []         # rows held back until that is decided
     it = iter(frames)
@@ -128,26 +132,36 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             if m is None or m.sum() < cfg.min_mask_px:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
                 vel = search = None
+                was_suspect = False
                 if twin is not None:
                     twin["gap"] = True
             else:
-                allow = idx - last_coarse >= cfg.recheck_every
+                allow = idx - last_coarse >= recheck_gap
                 jc = cfg.joint_recheck_every > 0 and idx - last_joint >= cfg.joint_recheck_every
                 consecutive = prev is not None and prev_ok == idx - 1
-                status, T, q, loss, iou, nit, ran, search = _one(
+                usual = max(float(np.median(recent)), cfg.recent_floor) if recent else None
+                status, T, q, loss, iou, nit, ran, search_new = _one(
                     renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg, allow, stage, jc, fine,
-                    mode, search if consecutive else None,
-                    max(float(np.median(recent)), cfg.recent_floor) if recent else None)
-                if status == "tracked":
+                    mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect)
+                # one suspect frame after a good one (a bad mask, most often) is reported as it is and
+                # the coarse search waits for the next; one far worse than that is no state to start from
+                was_suspect = status == "tracked" and not ran and loss > _suspect(cfg, usual)
+                glitch = was_suspect and loss > cfg.lost_factor * _suspect(cfg, usual)
+                if not glitch:
+                    search = search_new
+                if status == "tracked" and not glitch:
                     recent = (recent + [loss])[-15:]
                 if jc or ran:
                     last_joint = idx
                 if ran:
                     last_coarse = idx
+                    recheck_gap = (min(2 * recheck_gap, cfg.recheck_max) if status == "tracked"
+                                   else cfg.recheck_every)
                 # constant velocity only between consecutive tracked frames (never across a gap or a
                 # re-initialisation, where the difference is a jump, not motion)
-                vel = (T, prev[0]) if (status == "tracked" and prev is not None and prev_ok == idx - 1) else None
-                if T is not None and status != "lost":
+                vel = (T, prev[0]) if (status == "tracked" and not glitch and prev is not None
+                                       and prev_ok == idx - 1) else None
+                if T is not None and status != "lost" and not glitch:
                     prev = (T, q)
                     prev_ok = idx
                 if twin is not None and status == "tracked":
@@ -219,13 +233,16 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
-         usual_cost: float | None = None, no_coarse: bool = False):
+         usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
     ``mode``: how ``fine`` is used ("hybrid" | "exact", see :class:`TrackConfig`); None: not at all.
     ``search``: in "exact" mode, the search model's own fit of the previous frame (or None).
-    ``usual_cost``: what recent tracked frames cost (a re-initialisation far above it is "lost")."""
+    ``usual_cost``: what recent tracked frames cost (a re-initialisation far above it is "lost").
+    ``glitch_ok``: the frame before tracked well, so a suspect fit is returned as it is and one
+    that does not fit at all is "lost", without the coarse search: a single bad mask (a spill, a
+    bloat, a part missing) is common, and the search runs if the next frame is no better."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -281,12 +298,15 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 # frames; a far worse one (lost_factor x max_cost) always is
                 # (suspect: above max_cost, or above suspect_factor x what this video's frames cost:
                 # noisy masks cost more, and a re-initialisation there is a coin toss between near-twins)
-                suspect = max(cfg.max_cost, cfg.suspect_factor * usual_cost) if usual_cost else cfg.max_cost
-                if (cfg.method != "lm" or tracked[3] <= suspect
-                        or (not allow_recheck and tracked[3] <= cfg.lost_factor * suspect)):
+                suspect = _suspect(cfg, usual_cost)
+                far = tracked[3] > cfg.lost_factor * suspect
+                if (cfg.method != "lm" or tracked[3] <= suspect or glitch_ok
+                        or (not allow_recheck and not far)):
                     return (*tracked, False, search_out)
         except (RefineError, ValueError):
             pass
+        if tracked is None and glitch_ok and cfg.method == "lm":
+            return "lost", None, None, np.nan, np.nan, 0, False, None
     if no_coarse:
         return ("lost", None, None, np.nan, np.nan, 0, False, None) if tracked is None else (*tracked, False, search_out)
     tk = time.perf_counter()
@@ -324,6 +344,12 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
         except (RefineError, ValueError):
             pass
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
+
+
+def _suspect(cfg: TrackConfig, usual_cost: float | None) -> float:
+    """The cost above which a tracked fit is suspect: ``max_cost``, or ``suspect_factor`` x what this
+    video's frames usually cost when that is higher (noisy masks cost more)."""
+    return max(cfg.max_cost, cfg.suspect_factor * usual_cost) if usual_cost else cfg.max_cost
 
 
 def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):

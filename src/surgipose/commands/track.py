@@ -21,6 +21,9 @@ def register(sub):
     p.add_argument("--refine-renderer", choices=["mesh", "cones"], default="mesh",
                    help="renderer of the final refinement of every frame: the tool's exact meshes (default) or "
                         "the round cones fitted to them, which the search always uses (faster, less exact)")
+    p.add_argument("--smooth", type=int, default=5, metavar="N",
+                   help="also write kinematics_smoothed.csv: each frame's state the running median of N frames "
+                        "(odd; default 5; 0: off). kinematics.csv keeps the per-frame estimates")
     p.set_defaults(func=run_track)
     d = sub.add_parser("demo", help="render a short synthetic video with the built-in tool, track it, print errors")
     d.add_argument("--out", default="surgipose_demo")
@@ -54,6 +57,11 @@ def run_track(args):
     from ..track import track_frames
     from ..videoread import iter_frames, probe
 
+    smooth = getattr(args, "smooth", 0)
+    if smooth < 0 or (smooth > 1 and smooth % 2 == 0):
+        from ..errors import SurgiposeError
+
+        raise SurgiposeError(f"--smooth {smooth}: the window must be an odd number of frames (or 0: off)")
     cam = load_camera(args.camera)
     info = probe(args.video)
     if (info.width, info.height) != (cam.width, cam.height):
@@ -85,6 +93,11 @@ def run_track(args):
     from ..overlay import write_overlay, write_trajectory_plot
 
     table = read_csv(out / "kinematics.csv")
+    if smooth > 1:
+        from ..smooth import SmoothConfig, smooth_table
+
+        smooth_table(table, model, SmoothConfig(smooth)).write_csv(out / "kinematics_smoothed.csv")
+        summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth}
     write_trajectory_plot(table, out / "trajectory.png")
     if not getattr(args, "no_overlay", False):
         t1 = time.perf_counter()
@@ -110,14 +123,16 @@ def run_demo(args):
     paths = render_video(out / "synth", model, Camera.default(), args.trajectory, n_frames=args.frames, progress=True)
     run_track(argparse.Namespace(video=str(paths["video"]), camera=str(paths["camera"]), masks=str(paths["masks"]),
                                  tool="builtin", out=str(out / "track"), max_frames=None, resume=False,
-                                 no_overlay=False, refine_renderer="mesh"))
+                                 no_overlay=False, refine_renderer="mesh", smooth=5))
     try:
         from ..evaluate import evaluate
         from ..table import read_csv
 
-        res = evaluate(read_csv(out / "track" / "kinematics.csv"), read_csv(paths["gt"]), model=model)
-        keys = [k for k in res if any(s in k for s in ("ade", "fde", "within", "pitch", "jaw", "failed"))]
-        print("errors vs ground truth:", json.dumps({k: res[k] for k in keys}, indent=2, default=str))
+        gt = read_csv(paths["gt"])
+        for name in ("kinematics.csv", "kinematics_smoothed.csv"):
+            res = evaluate(read_csv(out / "track" / name), gt, model=model)
+            keys = [k for k in res if any(s in k for s in ("ade", "fde", "within", "pitch", "jaw", "failed"))]
+            print(f"errors of {name} vs ground truth:", json.dumps({k: res[k] for k in keys}, indent=2, default=str))
     except ImportError:
         print("(surgipose.evaluate not installed: skipping errors)")
     print(f"ground truth: {paths['gt']}\nestimate: {out / 'track' / 'kinematics.csv'}\n"
