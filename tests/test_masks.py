@@ -124,3 +124,24 @@ def test_folder_problems(tmp_path):
     assert src.mask(0).mask is not None
     bad = src.mask(1)
     assert bad.mask is None and "unreadable mask file" in bad.reason
+
+
+def test_fill_small_holes_fills_enclosed_specks_only():
+    from surgipose.masks import fill_small_holes
+
+    m = np.zeros((60, 80), bool)
+    m[10:50, 10:70] = True                 # 2400 px
+    m[20:23, 20:23] = False                # a 9 px speck: filled
+    m[30:45, 30:45] = False                # a 225 px enclosed region (> 1 % of the mask): kept
+    m[10:50, 60:62] = False                # a slot cut through to the outside: kept
+    m[0:5, 0:80] = True                    # a strip along the image border ...
+    m[2, 5:8] = False                      # ... with a gap on the border row itself: kept (touches the border)
+    m[0, 5:8] = False
+    out = fill_small_holes(m)
+    assert out[20:23, 20:23].all()
+    assert not out[30:45, 30:45].any() and not out[10:50, 60:62].any()
+    assert not out[0, 5:8].any()
+    assert (out | ~m).all() and (out & m).sum() == m.sum()      # only adds pixels
+    assert not fill_small_holes(np.zeros((5, 5), bool)).any()
+    big = fill_small_holes(m, max_fraction=0.2)
+    assert big[30:45, 30:45].all()

@@ -221,3 +221,21 @@ def _read_image(p: Path):
             return np.asarray(im.convert("RGB")), ""
     except (OSError, UnidentifiedImageError, ValueError) as e:
         return None, type(e).__name__ + (f": {e}" if str(e) else "")
+
+
+def fill_small_holes(mask: np.ndarray, max_fraction: float = 0.01) -> np.ndarray:
+    """``mask`` (bool) with its enclosed holes of at most ``max_fraction`` of its area filled (at least
+    16 px): segmenters punch small holes at specular highlights, and a tool's silhouette has none
+    (background regions that touch the image border are never filled)."""
+    import cv2
+
+    m = np.asarray(mask, dtype=bool)
+    if not m.any() or m.all():
+        return m
+    n, lab, stats, _ = cv2.connectedComponentsWithStats((~m).astype(np.uint8), connectivity=4)
+    H, W = m.shape
+    limit = max(16.0, max_fraction * float(m.sum()))
+    x, y, w, h, area = (stats[:, k] for k in range(5))
+    inner = (x > 0) & (y > 0) & (x + w < W) & (y + h < H) & (area <= limit)
+    inner[0] = False                     # label 0: the mask's own pixels
+    return m | inner[lab]

@@ -20,6 +20,7 @@ from .coarse import CoarseConfig, coarse_estimate, joint_recheck
 from .crop import make_views
 from .geometry import rotation_angle
 from .joints import roll_twin
+from .masks import fill_small_holes
 from .objective import hard_iou
 from .refine import LMConfig, RefineConfig, RefineError, refine, refine_lm
 from .table import STATUSES, KinematicsTable, TableWriter, read_csv, truncate_incomplete
@@ -50,6 +51,7 @@ class TrackConfig:
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
     min_mask_px: int = 30
+    fill_holes: float = 0.01           # enclosed mask holes up to this fraction of its area are filled (0: off)
     use_rgb: bool = True
     method: str = "lm"                 # per-frame refinement: "lm" (Levenberg-Marquardt) or "adam"
     lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01, tol=1e-2))   # joints held where unseen;
@@ -127,6 +129,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 continue
             t0 = time.perf_counter()
             m = masks(idx)
+            if m is not None and cfg.fill_holes > 0:
+                m = fill_small_holes(m, cfg.fill_holes)
             stage["mask"] += time.perf_counter() - t0
             row = {"frame": idx, "time_s": t_s}
             if m is None or m.sum() < cfg.min_mask_px:
