@@ -230,12 +230,18 @@ def fill_small_holes(mask: np.ndarray, max_fraction: float = 0.01) -> np.ndarray
     import cv2
 
     m = np.asarray(mask, dtype=bool)
-    if not m.any() or m.all():
+    u8 = m.view(np.uint8) if m.flags.c_contiguous else m.astype(np.uint8)
+    x0, y0, bw, bh = cv2.boundingRect(u8)
+    if bw == 0 or m.all():
         return m
-    n, lab, stats, _ = cv2.connectedComponentsWithStats((~m).astype(np.uint8), connectivity=4)
-    H, W = m.shape
-    limit = max(16.0, max_fraction * float(m.sum()))
+    sub = m[y0:y0 + bh, x0:x0 + bw]          # an enclosed hole lies inside the mask's bounding box
+    n, lab, stats, _ = cv2.connectedComponentsWithStats((~sub).astype(np.uint8), connectivity=4)
+    limit = max(16.0, max_fraction * float(np.count_nonzero(sub)))
     x, y, w, h, area = (stats[:, k] for k in range(5))
-    inner = (x > 0) & (y > 0) & (x + w < W) & (y + h < H) & (area <= limit)
+    inner = (x > 0) & (y > 0) & (x + w < bw) & (y + h < bh) & (area <= limit)
     inner[0] = False                     # label 0: the mask's own pixels
-    return m | inner[lab]
+    if not inner.any():
+        return m
+    out = m.copy()
+    out[y0:y0 + bh, x0:x0 + bw] |= inner[lab]
+    return out
