@@ -235,7 +235,7 @@ def fill_small_holes(mask: np.ndarray, max_fraction: float = 0.01) -> np.ndarray
     if bw == 0 or m.all():
         return m
     sub = m[y0:y0 + bh, x0:x0 + bw]          # an enclosed hole lies inside the mask's bounding box
-    n, lab, stats, _ = cv2.connectedComponentsWithStats((~sub).astype(np.uint8), connectivity=4)
+    _, lab, stats, _ = cv2.connectedComponentsWithStats((~sub).astype(np.uint8), connectivity=4)
     limit = max(16.0, max_fraction * float(np.count_nonzero(sub)))
     x, y, w, h, area = (stats[:, k] for k in range(5))
     inner = (x > 0) & (y > 0) & (x + w < bw) & (y + h < bh) & (area <= limit)

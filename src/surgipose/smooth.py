@@ -55,8 +55,7 @@ def smooth_table(table: KinematicsTable, model, cfg: SmoothConfig | None = None)
     """The table with every valid frame's state replaced by the running median (module docstring).
     Rows are in frame order; extras (status, loss, ...) are kept."""
     cfg = cfg or SmoothConfig()
-    order = np.argsort(table.frame, kind="stable")
-    if not np.array_equal(order, np.arange(len(table))):
+    if np.any(np.diff(table.frame) < 0):
         raise ValueError(f"{table.source or 'table'}: rows must be in frame order to be smoothed")
     h = cfg.window // 2
     valid = table.valid
@@ -82,8 +81,6 @@ def smooth_table(table: KinematicsTable, model, cfg: SmoothConfig | None = None)
         T[i, :3, :3] = matrix_from_quat_xyzw(m / np.linalg.norm(m))
     q[valid] = model.spec.limits.project(q[valid])
     out = KinematicsTable.from_states(model, table.frame, table.time_s, T, q, table.extras)
-    out.T_camera_tooltip[~valid] = table.T_camera_tooltip[~valid]
-    out.T_camera_shaft[~valid] = table.T_camera_shaft[~valid]
-    out.q[~valid] = table.q[~valid]
+    out.T_camera_tooltip[~valid] = table.T_camera_tooltip[~valid]      # invalid rows: as they were
     out.source = table.source
     return out

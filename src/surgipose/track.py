@@ -149,8 +149,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect)
                 # one suspect frame after a good one (a bad mask, most often) is reported as it is and
                 # the coarse search waits for the next; one far worse than that is no state to start from
-                was_suspect = status == "tracked" and not ran and loss > _suspect(cfg, usual)
-                glitch = was_suspect and loss > cfg.lost_factor * _suspect(cfg, usual)
+                suspect = _suspect(cfg, usual)
+                was_suspect = status == "tracked" and not ran and loss > suspect
+                glitch = was_suspect and loss > cfg.lost_factor * suspect
                 if not glitch:
                     search = search_new
                 if status == "tracked" and not glitch:

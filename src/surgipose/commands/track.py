@@ -8,6 +8,9 @@ import time
 from pathlib import Path
 
 
+SMOOTH_FRAMES = 5       # default running-median window of kinematics_smoothed.csv (smooth.SmoothConfig)
+
+
 def register(sub):
     p = sub.add_parser("track", help="track a tool through a video: VIDEO --camera CAM.yaml --masks DIR --out DIR")
     p.add_argument("video")
@@ -21,7 +24,7 @@ def register(sub):
     p.add_argument("--refine-renderer", choices=["mesh", "cones"], default="mesh",
                    help="renderer of the final refinement of every frame: the tool's exact meshes (default) or "
                         "the round cones fitted to them, which the search always uses (faster, less exact)")
-    p.add_argument("--smooth", type=int, default=5, metavar="N",
+    p.add_argument("--smooth", type=int, default=SMOOTH_FRAMES, metavar="N",
                    help="also write kinematics_smoothed.csv: each frame's state the running median of N frames "
                         "(odd; default 5; 0: off). kinematics.csv keeps the per-frame estimates")
     p.set_defaults(func=run_track)
@@ -52,21 +55,21 @@ def run_track(args):
     from tqdm import tqdm
 
     from ..camera_io import load_camera
+    from ..errors import SurgiposeError
     from ..masks import MaskSource
+    from ..smooth import SmoothConfig
     from ..table import read_csv
     from ..track import track_frames
     from ..videoread import iter_frames, probe
 
     smooth = getattr(args, "smooth", 0)
-    if smooth < 0 or (smooth > 1 and smooth % 2 == 0):
-        from ..errors import SurgiposeError
-
-        raise SurgiposeError(f"--smooth {smooth}: the window must be an odd number of frames (or 0: off)")
+    try:
+        smooth_cfg = SmoothConfig(smooth) if smooth else None      # checked before the long run
+    except ValueError as e:
+        raise SurgiposeError(f"--smooth {smooth}: {e} (0: off)") from None
     cam = load_camera(args.camera)
     info = probe(args.video)
     if (info.width, info.height) != (cam.width, cam.height):
-        from ..errors import SurgiposeError
-
         raise SurgiposeError(f"{args.camera}: camera is {cam.width}x{cam.height} but {args.video} is {info.width}x{info.height}")
     masks = MaskSource(args.masks, size=(cam.width, cam.height))
     model, renderer, fine = _tracker(args.tool, args.refine_renderer)
@@ -93,10 +96,10 @@ def run_track(args):
     from ..overlay import write_overlay, write_trajectory_plot
 
     table = read_csv(out / "kinematics.csv")
-    if smooth > 1:
-        from ..smooth import SmoothConfig, smooth_table
+    if smooth_cfg is not None and smooth_cfg.window > 1:
+        from ..smooth import smooth_table
 
-        smooth_table(table, model, SmoothConfig(smooth)).write_csv(out / "kinematics_smoothed.csv")
+        smooth_table(table, model, smooth_cfg).write_csv(out / "kinematics_smoothed.csv")
         summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth}
     write_trajectory_plot(table, out / "trajectory.png")
     if not getattr(args, "no_overlay", False):
@@ -123,7 +126,7 @@ def run_demo(args):
     paths = render_video(out / "synth", model, Camera.default(), args.trajectory, n_frames=args.frames, progress=True)
     run_track(argparse.Namespace(video=str(paths["video"]), camera=str(paths["camera"]), masks=str(paths["masks"]),
                                  tool="builtin", out=str(out / "track"), max_frames=None, resume=False,
-                                 no_overlay=False, refine_renderer="mesh", smooth=5))
+                                 no_overlay=False, refine_renderer="mesh", smooth=SMOOTH_FRAMES))
     try:
         from ..evaluate import evaluate
         from ..table import read_csv
