@@ -265,3 +265,34 @@ def test_cached_kinematics_of_the_last_state_never_leak_into_another(tool, mesh)
         b = fresh(T, q, K)
         np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(a[3], b[3])
+
+
+def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh):
+    """The edges are sampled in mk.NBLOCK blocks into separate shares of the output, then packed: the
+    same samples (as a set) whatever the capacity, and a capacity too small is reported as len(pix)
+    (so that :meth:`MeshRenderer._samples` retries), never as a silently truncated outline."""
+    T, q, K = random_views(tool, 1, 96, seed=4)[0]
+    X, uvz, tw, vis = mesh._pose(np.asarray(T), np.asarray(q), np.asarray(K), 96, 96)
+    buf = mesh._raster(uvz, vis, 96, 96, False)[0]
+
+    def run(cap):
+        pix, Js, geo = np.empty(cap, np.int64), np.empty((cap, 9)), np.empty((cap, 5))
+        n = mk.edge_samples(uvz, X, mesh.meshes.vlink, mesh.meshes.edges, mesh.meshes.opp, mesh.meshes.chunk_edges,
+                            vis, buf, 96, 96, mesh.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
+        if n == cap:
+            return None
+        order = np.lexsort((geo[:n, 1], geo[:n, 0]))
+        return pix[:n][order], Js[:n][order], geo[:n][order]
+
+    big = run(400000)
+    n = len(big[0])
+    assert n > 200 and len(np.unique(big[2][:, :2], axis=0)) == n         # no sample twice
+    tight = None
+    for cap in (n * mk.NBLOCK, 2 * n * mk.NBLOCK):
+        tight = tight or run(cap)
+    assert tight is not None
+    for a, b in zip(big, tight):
+        np.testing.assert_array_equal(a, b)
+    assert run(n // 2) is None                                                # too small: reported
+    # the renderer's own path gives that outline too (the caller's retry loop)
+    assert mesh._samples(uvz, X, tw, vis, buf, 96, 96, np.asarray(K))[0] == n

@@ -22,6 +22,7 @@ import numba as nb
 import numpy as np
 
 ZNEAR = 1e-4        # m: geometry nearer than this to the camera plane is not drawn
+NBLOCK = 4          # fixed work blocks of the parallel kernels (results do not depend on the thread count)
 
 
 @nb.njit(cache=True, inline="always")
@@ -61,14 +62,29 @@ def _chunk_range(offsets, vis):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, parallel=True)
 def raster(uvz, faces, face_cull, chunk_faces, vis, H, W, S, full, buf, zbuf, fbuf):
     """Fill ``buf`` (H*S, W*S) uint8 with the union of the triangles of the visible chunks; with
     ``full`` also the nearest depth ``zbuf`` and the index of the nearest triangle ``fbuf`` per cell.
     Triangles with ``face_cull`` set (closed, consistently wound meshes) are drawn only when they face
-    the camera: the front faces of a closed surface cover its whole silhouette."""
+    the camera: the front faces of a closed surface cover its whole silhouette.  The silhouette alone
+    is drawn by NBLOCK blocks of triangles in parallel (they only ever write 1s, so the order does
+    not matter); the z-buffered pass is serial."""
+    idx = _chunk_range(chunk_faces, vis)
+    if full:
+        _raster_range(uvz, faces, face_cull, idx, 0, len(idx), H, W, S, True, buf, zbuf, fbuf)
+        return
+    step = (len(idx) + NBLOCK - 1) // NBLOCK
+    for b in nb.prange(NBLOCK):
+        _raster_range(uvz, faces, face_cull, idx, b * step, min(len(idx), (b + 1) * step), H, W, S, False, buf,
+                      zbuf, fbuf)
+
+
+@nb.njit(cache=True)
+def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zbuf, fbuf):
     HS, WS = H * S, W * S
-    for f in _chunk_range(chunk_faces, vis):
+    for ii in range(lo_f, hi_f):
+        f = idx[ii]
         i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
         if uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR:
             continue
@@ -155,16 +171,42 @@ def transform(verts, vlink, Tcl, K, X, uvz):
         uvz[k, 2] = z
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, parallel=True)
 def edge_samples(uvz, X, vlink, edges, opp, chunk_edges, vis, buf, H, W, S, fx, fy, tw, pix, Js, geo):
     """Outline samples (module docstring): for each, its pixel index y*W+x and Js (9,), the derivative
     of that pixel's coverage w.r.t. the increment x, from the per-link twists ``tw`` (L, 9, 6):
     dX/dx_c = omega_c x X + v_c, and geo (5,): its point u, v, outward normal and length ds.
-    Writes up to len(pix) samples and returns their number."""
+    Writes up to len(pix) samples and returns their number (len(pix) when they did not fit).  The
+    edges are processed in NBLOCK parallel blocks, each into its own share of the output, then packed
+    in block order (so the result does not depend on the thread count)."""
+    idx = _chunk_range(chunk_edges, vis)
+    cap = pix.shape[0] // NBLOCK
+    step = (len(idx) + NBLOCK - 1) // NBLOCK
+    counts = np.zeros(NBLOCK, np.int64)
+    for b in nb.prange(NBLOCK):
+        counts[b] = _edge_range(uvz, X, vlink, edges, opp, idx, b * step, min(len(idx), (b + 1) * step), buf, H, W,
+                                S, fx, fy, tw, pix, Js, geo, b * cap, cap)
     n = 0
-    cap = pix.shape[0]
+    for b in range(NBLOCK):
+        if counts[b] >= cap:
+            return pix.shape[0]
+        if b > 0:
+            for k in range(counts[b]):
+                pix[n + k] = pix[b * cap + k]
+                Js[n + k] = Js[b * cap + k]
+                geo[n + k] = geo[b * cap + k]
+        n += counts[b]
+    return n
+
+
+@nb.njit(cache=True)
+def _edge_range(uvz, X, vlink, edges, opp, idx, lo_e, hi_e, buf, H, W, S, fx, fy, tw, pix, Js, geo, base, cap):
+    """Outline samples of the edges idx[lo_e:hi_e], written from index ``base``; returns their number
+    (``cap`` when they did not fit)."""
+    n = 0
     eps = 1.0 / S
-    for e in _chunk_range(chunk_edges, vis):
+    for ii in range(lo_e, hi_e):
+        e = idx[ii]
         i, j = edges[e, 0], edges[e, 1]
         za, zb = uvz[i, 2], uvz[j, 2]
         if za <= ZNEAR or zb <= ZNEAR:
@@ -220,14 +262,15 @@ def edge_samples(uvz, X, vlink, edges, opp, chunk_edges, vis, buf, H, W, S, fx, 
             w0 = ds * ox * fx * iz
             w1 = ds * oy * fy * iz
             w2 = -ds * (ox * fx * P0 + oy * fy * P1) * iz * iz
-            pix[n] = py * W + px
-            geo[n, 0], geo[n, 1], geo[n, 2], geo[n, 3], geo[n, 4] = u, v, ox, oy, ds
+            o = base + n
+            pix[o] = py * W + px
+            geo[o, 0], geo[o, 1], geo[o, 2], geo[o, 3], geo[o, 4] = u, v, ox, oy, ds
             for c in range(9):
                 o0, o1, o2 = tw[l, c, 0], tw[l, c, 1], tw[l, c, 2]
                 d0 = o1 * P2 - o2 * P1 + tw[l, c, 3]
                 d1 = o2 * P0 - o0 * P2 + tw[l, c, 4]
                 d2 = o0 * P1 - o1 * P0 + tw[l, c, 5]
-                Js[n, c] = w0 * d0 + w1 * d1 + w2 * d2
+                Js[o, c] = w0 * d0 + w1 * d1 + w2 * d2
             n += 1
     return n
 
