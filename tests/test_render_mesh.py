@@ -296,3 +296,22 @@ def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh
     assert run(n // 2) is None                                                # too small: reported
     # the renderer's own path gives that outline too (the caller's retry loop)
     assert mesh._samples(uvz, X, tw, vis, buf, 96, 96, np.asarray(K))[0] == n
+
+
+def test_footprint_holds_the_whole_silhouette(tool, mesh):
+    """The overlay renders only the footprint box: that crop must equal the full render there, and
+    nothing of the full render may fall outside it; a tool out of view has no footprint."""
+    for T, q, K in random_views(tool, 3, 160, seed=7):
+        full = _render(mesh, T, q, K, 160).alpha[0].numpy()
+        x0, y0, x1, y1 = mesh.footprint(T, q, K, 160, 160)
+        assert (x1 - x0) * (y1 - y0) < 160 * 160
+        Kc = np.array(K, float)
+        Kc[0, 2] -= x0
+        Kc[1, 2] -= y0
+        crop = mesh.render(torch.as_tensor(T)[None], torch.as_tensor(q)[None], torch.as_tensor(Kc),
+                           (y1 - y0, x1 - x0), SIL).alpha[0].numpy()
+        np.testing.assert_allclose(crop, full[y0:y1, x0:x1], atol=1e-12)
+        assert full[y0:y1, x0:x1].sum() == pytest.approx(full.sum(), abs=1e-9) and full.sum() > 100
+        away = np.array(T, float)
+        away[0, 3] += 1.0                      # 1 m to the side: out of the image
+        assert mesh.footprint(away, q, K, 160, 160) is None

@@ -27,7 +27,7 @@ def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera
     tmp = out_path.with_name(out_path.stem + ".partial" + out_path.suffix)
     rows = {int(f): i for i, f in enumerate(table.frame)}
     status = table.extras.get("status", np.array(["tracked"] * len(table), dtype=object))
-    K = torch.tensor(camera.K, dtype=torch.float32)
+    K = torch.tensor(camera.K, dtype=torch.float64)
     st = RenderSettings(want_rgb=False, want_parts=False, want_depth=False)
     fps = 30.0
     if len(table) > 1 and np.isfinite(table.time_s).all() and np.ptp(table.time_s) > 0:
@@ -35,31 +35,40 @@ def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera
     c = av.open(str(tmp), "w")
     s = c.add_stream("libx264", rate=int(round(fps)))
     s.width, s.height, s.pix_fmt = camera.width - camera.width % 2, camera.height - camera.height % 2, "yuv420p"
+    s.options = {"preset": "veryfast", "crf": "23"}    # a preview: x264's default preset takes 3x longer
     try:
         for idx, rgb, _ in iter_frames(video):
-            img = np.ascontiguousarray(rgb[..., ::-1])
+            img = np.require(rgb, np.uint8, ['C', 'W'])           # drawn on in RGB (colours below are BGR)
             i = rows.get(idx)
             label, col = "no estimate", (160, 160, 160)
             if i is not None:
                 label = str(status[i])
-                col = STATUS_BGR.get(label, (255, 255, 255))
+                col = STATUS_BGR.get(label, (255, 255, 255))[::-1]
                 T, q = table.T_camera_shaft[i], table.q[i]
                 if np.isfinite(T).all() and np.isfinite(q).all():
-                    with torch.no_grad():
-                        a = renderer.render(torch.tensor(T, dtype=torch.float32)[None],
-                                            torch.tensor(q, dtype=torch.float32)[None], K,
-                                            (camera.height, camera.width), st).alpha[0].numpy()
-                    cs, _ = cv2.findContours((a > 0.5).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-                    cv2.drawContours(img, cs, -1, col, 2)
+                    box = (renderer.footprint(T, q, camera.K, camera.height, camera.width)
+                           if hasattr(renderer, "footprint") else (0, 0, camera.width, camera.height))
+                    if box is not None:          # render only the tool's box of the frame
+                        x0, y0, x1, y1 = box
+                        Kc = K.clone()
+                        Kc[0, 2] -= x0
+                        Kc[1, 2] -= y0
+                        with torch.no_grad():            # float64 as given: the renderer reuses the footprint's FK
+                            a = renderer.render(torch.tensor(T, dtype=torch.float64)[None],
+                                                torch.tensor(q, dtype=torch.float64)[None], Kc,
+                                                (y1 - y0, x1 - x0), st).alpha[0].numpy()
+                        cs, _ = cv2.findContours((a > 0.5).astype(np.uint8), cv2.RETR_EXTERNAL,
+                                                 cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
+                        cv2.drawContours(img, cs, -1, col, 2)
                     Tt = table.T_camera_tooltip[i]
                     axes = Tt[:3, 3] + 0.006 * Tt[:3, :3].T       # 6 mm x (red), y (green), z (blue) axes
                     uv = camera.project(np.vstack([Tt[:3, 3], axes]))
                     if np.isfinite(uv).all():
                         o = tuple(int(round(x)) for x in uv[0])
-                        for k, bgr in enumerate([(0, 0, 255), (0, 255, 0), (255, 0, 0)]):
-                            cv2.line(img, o, tuple(int(round(x)) for x in uv[k + 1]), bgr, 2)
+                        for k, rgb_c in enumerate([(255, 0, 0), (0, 255, 0), (0, 0, 255)]):
+                            cv2.line(img, o, tuple(int(round(x)) for x in uv[k + 1]), rgb_c, 2)
             cv2.putText(img, f"frame {idx}  {label}", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, col, 2)
-            fr = av.VideoFrame.from_ndarray(img[: s.height, : s.width, ::-1].copy(), format="rgb24")
+            fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img[: s.height, : s.width]), format="rgb24")
             for p in s.encode(fr):
                 c.mux(p)
             if progress is not None:

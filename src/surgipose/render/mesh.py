@@ -214,6 +214,21 @@ class MeshRenderer:
         mk.transform(ms.verts, ms.vlink, Tcl, np.ascontiguousarray(K), X, uvz)
         return X, uvz, tw, ms.visible_chunks(Tcl, K, H, W)
 
+    def footprint(self, T_camera_shaft, q, K, H: int, W: int):
+        """Pixel box (x0, y0, x1, y1), x1 / y1 exclusive, that holds the tool's silhouette in an H x W
+        image of intrinsics K (the projections of all vertices in front of the camera, one pixel of
+        margin), or None where none of it is in the image."""
+        T = np.asarray(T_camera_shaft, float).reshape(4, 4)
+        K = np.asarray(K, float).reshape(3, 3)
+        _, uvz, _, _ = self._pose(T, np.asarray(q, float).reshape(3), K, H, W)
+        uv = uvz[uvz[:, 2] > mk.ZNEAR, :2]
+        if not len(uv):
+            return None
+        x0, y0 = np.floor(uv.min(0)).astype(int) - 1
+        x1, y1 = np.ceil(uv.max(0)).astype(int) + 2
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+        return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+
     def _raster(self, uvz, vis, H, W, full):
         S = self.S
         buf = np.zeros((H * S, W * S), np.uint8)
