@@ -242,3 +242,17 @@ def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tm
     off = trk.TrackConfig(twin_frames=0)                        # without the twin: the wrong answer stays
     trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 4), lambda i: ms[i], tmp_path / "o.csv", off)
     assert roll(read_csv(tmp_path / "o.csv"), 0) > 150.0
+
+
+def test_suspect_threshold_follows_what_the_video_costs():
+    """A fit is suspect above 2x what this video's tracked frames cost (floored), so that on clean
+    masks (costs ~1e-5) a drift into a wrong basin is caught long before the cost a noisy mask has;
+    the absolute max_cost applies only before any frame has tracked."""
+    from surgipose.track import TrackConfig, _suspect
+
+    cfg = TrackConfig()
+    assert _suspect(cfg, None) == cfg.max_cost
+    clean = max(2e-5, cfg.recent_floor)                 # as the tracker floors the recent median
+    assert _suspect(cfg, clean) == pytest.approx(cfg.suspect_factor * cfg.recent_floor)
+    assert _suspect(cfg, clean) < cfg.max_cost / 2
+    assert _suspect(cfg, 2.5e-3) == pytest.approx(5e-3)  # noisy masks: their own, higher level

@@ -31,15 +31,18 @@ class TrackConfig:
     crop_size: int = 128               # distal crop (wrist, jaws)
     full_size: int = 64                # whole-mask crop (shaft axis)
     min_iou: float = 0.8               # hard IoU in the distal crop; below: re-initialise (coarse)
-    max_cost: float = 0.003            # fit cost above which the frame is suspect (a wrong basin fits the
-                                       # silhouette but not the details): the coarse estimator is tried
+    max_cost: float = 0.003            # fit cost above which a frame is suspect while the video has no tracked
+                                       # frames yet (a wrong basin fits the silhouette but not the details): the
+                                       # coarse estimator is tried
     recheck_every: int = 15            # ... at most this often, and its answer kept only if it fits better;
     recheck_max: int = 240             # each re-check the track survives doubles that gap, up to this
                                        # (a noisy video is suspect all along; a re-initialisation resets it)
-    suspect_factor: float = 2.0        # ... or above this x the recent tracked frames' median cost (when higher)
-    lost_factor: float = 4.0           # a cost above lost_factor x max_cost is re-checked on every frame;
-                                       # a re-initialisation costing more than that, or more than
-                                       # lost_factor x the recent tracked frames' median cost, is "lost"
+    suspect_factor: float = 2.0        # after that: above this x the recent tracked frames' median cost (what
+                                       # this video's fits cost: clean masks 1e-5, noisy 2e-3), so that a fit
+                                       # drifting into a wrong basin on a clean video is caught early
+    lost_factor: float = 4.0           # a cost above lost_factor x the suspect threshold is re-checked on every
+                                       # frame; a re-initialisation costing more than lost_factor x max_cost, or
+                                       # more than lost_factor x the recent tracked frames' median cost, is "lost"
     recent_floor: float = 5e-4         # ... that median taken as at least this
     joint_recheck_every: int = 10      # frames between wrist / jaw searches at the tracked pose (0: never)
     joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
@@ -300,9 +303,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                         tracked = ("tracked", b[0], b[1], b[2], b[3], tracked[5])
                         search_out = None            # the search state no longer matches
                 # a suspect fit is re-checked with the coarse estimator at most every recheck_every
-                # frames; a far worse one (lost_factor x max_cost) always is
-                # (suspect: above max_cost, or above suspect_factor x what this video's frames cost:
-                # noisy masks cost more, and a re-initialisation there is a coin toss between near-twins)
+                # frames; a far worse one (lost_factor x that threshold) always is
+                # (suspect: above suspect_factor x what this video's frames cost, or max_cost before
+                # there are any: noisy masks cost more, and a re-initialisation there is a coin toss)
                 suspect = _suspect(cfg, usual_cost)
                 far = tracked[3] > cfg.lost_factor * suspect
                 if (cfg.method != "lm" or tracked[3] <= suspect or glitch_ok
@@ -352,9 +355,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
 
 
 def _suspect(cfg: TrackConfig, usual_cost: float | None) -> float:
-    """The cost above which a tracked fit is suspect: ``max_cost``, or ``suspect_factor`` x what this
-    video's frames usually cost when that is higher (noisy masks cost more)."""
-    return max(cfg.max_cost, cfg.suspect_factor * usual_cost) if usual_cost else cfg.max_cost
+    """The cost above which a tracked fit is suspect: ``suspect_factor`` x what this video's frames
+    usually cost (``usual_cost``, at least ``recent_floor``), or ``max_cost`` before any is known."""
+    return cfg.suspect_factor * usual_cost if usual_cost else cfg.max_cost
 
 
 def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
