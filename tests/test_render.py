@@ -177,6 +177,26 @@ def _scene(tool):
     return cam, T, q
 
 
+def test_observation_crops_equal_the_crop_of_the_whole_image():
+    """make_observation resamples only the window's part of the mask and image (with a margin for
+    the interpolation taps): the same crops as from the whole image, for windows inside, across the
+    border, smaller and larger than the crop size, and wholly outside."""
+    from surgipose.crop import distal_window, make_observation
+
+    rng = np.random.default_rng(0)
+    cam = Camera.default()
+    img = rng.random((cam.height, cam.width, 3)).astype(np.float32)
+    mask = rng.random((cam.height, cam.width)) > 0.5
+    for win in [(100.3, 50.7, 80.2, 80.2), (-30.5, -20.2, 100.0, 100.0), (600.5, 440.1, 90.0, 90.0),
+                (10.0, 10.0, 30.0, 30.0), (-500.0, -500.0, 100.0, 100.0), (0.0, 0.0, 640.0, 640.0),
+                distal_window(mask)]:
+        for size in (64, 128):
+            o, _, _ = make_observation(cam, mask, img, win, size)
+            x0, y0, w, h = win
+            np.testing.assert_array_equal(o.mask.numpy(), crop_image(mask.astype(np.float32), x0, y0, w, h, size))
+            np.testing.assert_array_equal(o.rgb.numpy(), crop_image(img, x0, y0, w, h, size))
+
+
 def test_refine_recovers_offset_and_reports(tool):
     from surgipose.crop import distal_window, make_observation
     from surgipose.refine import RefineConfig, refine

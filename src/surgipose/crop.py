@@ -31,8 +31,10 @@ def distal_window(mask: np.ndarray, shaft_width_px: float | None = None, extent:
     ys, xs = np.nonzero(mask) if pixels is None else pixels
     if len(xs) == 0:
         raise ValueError("empty mask")
-    pts = np.stack([xs, ys], 1).astype(float)
     border = (xs == 0) | (ys == 0) | (xs == W - 1) | (ys == H - 1)
+    entry = np.array([xs[border].mean(), ys[border].mean()]) if border.any() else None
+    k = max(1, len(xs) // 30000)          # the statistics below from at most ~60k pixels (HD masks are large)
+    pts = np.stack([xs[::k], ys[::k]], 1).astype(float)
     c = pts.mean(0)
     X = pts - c
     _, _, Vt = np.linalg.svd(X[:: max(1, len(X) // 4000)], full_matrices=False)
@@ -41,8 +43,7 @@ def distal_window(mask: np.ndarray, shaft_width_px: float | None = None, extent:
     length = s.max() - s.min() + 1
     if shaft_width_px is None:
         shaft_width_px = max(3.0, len(xs) / length)
-    if border.any():
-        entry = pts[border].mean(0)
+    if entry is not None:
         dist = np.linalg.norm(pts - entry, axis=1)
         far = pts[dist >= np.percentile(dist, 99.5)].mean(0)
     else:
@@ -62,12 +63,18 @@ def make_observation(camera: Camera, mask: np.ndarray, image: np.ndarray | None,
     """-> (Observation, K_crop tensor, crop Camera)."""
     x0, y0, w, h = window
     cam = camera.crop(x0, y0, w, h, size)
-    m = crop_image(mask.astype(np.float32), x0, y0, w, h, size, "area")
+    # resample from the window's part of the image only (2 px of margin: the linear taps stay exact)
+    H, W = mask.shape[:2]
+    xa, ya = min(max(int(np.floor(x0)) - 2, 0), W), min(max(int(np.floor(y0)) - 2, 0), H)
+    xb, yb = max(min(int(np.ceil(x0 + w)) + 2, W), xa), max(min(int(np.ceil(y0 + h)) + 2, H), ya)
+    if xb - xa < 2 or yb - ya < 2:       # (almost) all outside the image
+        xa, ya, xb, yb = 0, 0, W, H
+    m = crop_image(mask[ya:yb, xa:xb].astype(np.float32), x0 - xa, y0 - ya, w, h, size, "area")
     valid = crop_valid(mask.shape, x0, y0, w, h, size)
     rgb = None
     if image is not None:
-        img = _float_image(image)
-        rgb = torch.as_tensor(crop_image(img, x0, y0, w, h, size, "area"), dtype=dtype, device=device)
+        img = _float_image(image[ya:yb, xa:xb])
+        rgb = torch.as_tensor(crop_image(img, x0 - xa, y0 - ya, w, h, size, "area"), dtype=dtype, device=device)
     obs = Observation(torch.as_tensor(m, dtype=dtype, device=device), rgb,
                       torch.as_tensor(valid, device=device))
     return obs, torch.as_tensor(cam.K, dtype=dtype, device=device), cam

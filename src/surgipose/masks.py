@@ -189,11 +189,13 @@ class MaskSource:
             return arr != 0
         if self.mask_id is not None:
             return arr == self.mask_id
+        nonzero = arr != 0
+        v = arr[nonzero]
+        if not len(v) or v.min() == v.max():             # one value (the usual binary mask): no histogram
+            return nonzero
         # the values present (a histogram for 8-bit masks: several times faster than np.unique)
         vals = np.flatnonzero(np.bincount(arr.ravel(), minlength=256)) if arr.dtype == np.uint8 else np.unique(arr)
-        nz = vals[vals != 0]
-        if len(nz) <= 1:
-            return arr != 0
+        nz = vals[vals != 0]                                  # at least two values here
         if arr.dtype == np.uint8 and 255 in vals and np.mean((arr == 0) | (arr == 255)) >= 0.99:
             return arr > self.jpeg_threshold                  # anti-aliased 0/255 mask
         ids = ", ".join(map(str, nz[:8])) + (", ..." if len(nz) > 8 else "")
