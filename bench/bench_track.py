@@ -1,6 +1,6 @@
 """Tracking benchmark on the project's synthetic videos: ADE / FDE / depth bias / joint errors /
 within 5 mm & 5 deg and fps per configuration.  Run:
-    MUJOCO_GL=egl .venv/bin/python bench/bench_track.py [--frames 60] [--tool URDF] [--init coarse|gt]
+    MUJOCO_GL=egl .venv/bin/python bench/bench_track.py [--frames 60] [--tool URDF] [--init coarse|gt] [--size WxH --fx F]
 ``twin_5``: frames not within 5 mm / 5 deg of the truth but of its 180-degree roll twin (the same
 silhouette; see :func:`surgipose.joints.roll_twin`).  ``--init gt`` starts the first frame from the ground truth (an oracle, to measure the tracker alone);
 the default starts from the coarse estimator, as `surgipose track` does."""
@@ -10,6 +10,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -47,15 +48,19 @@ def main():
                     help="also report the running-median smoothed trajectory of this many frames (rows '+medN'; 0: off)")
     ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
                     help="renderer of the refinements: the exact mesh (default) or the search renderer's cones")
+    ap.add_argument("--size", default="640x480", help="video size WxH (another camera: a check that nothing is tuned "
+                    "to the default one)")
+    ap.add_argument("--fx", type=float, default=900.0, help="focal length in pixels (fy = fx, principal point at the centre)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     model = load_tool(a.tool)
     renderer = PrimitiveRenderer(model, get_primitives(model))
     fine = MeshRenderer(model) if a.fine == "mesh" else None
-    cam = Camera.default()
+    w, h = (int(x) for x in a.size.lower().split("x"))
+    cam = Camera(np.array([[a.fx, 0, (w - 1) / 2], [0, a.fx, (h - 1) / 2], [0, 0, 1]]), w, h, np.zeros(5), "bench")
     hdr = ["trajectory", "masks", "ADE_mm", "FDE_mm", "z_mean_mm", "pitch_deg", "yaw_deg", "jaw_deg", "within_5", "twin_5", "reinit", "lost",
            "fps_total", "fps_median"]
-    print(f"tool {model.name}, {a.frames} frames 640x480, init={a.init}, per-frame method={a.method}, fine={a.fine}")
+    print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), init={a.init}, per-frame method={a.method}, fine={a.fine}")
     print(" ".join(f"{h:>12}" for h in hdr))
     with tempfile.TemporaryDirectory() as tmp:
         for traj in a.trajectories.split(","):
