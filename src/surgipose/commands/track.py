@@ -93,6 +93,9 @@ def run_track(args):
               f"the frames read are in {out / 'kinematics.csv'}")
         summary["truncated"] = True
     summary["fps"] = summary["frames"] / summary["seconds_tracking"] if summary["seconds_tracking"] > 0 else None
+    # the coarse search (first frame, re-initialisations, re-checks) is a few seconds each time: without it
+    rest = summary["seconds_tracking"] - summary["seconds_per_stage"].get("coarse", 0.0)
+    summary["fps_excluding_coarse"] = summary["frames"] / rest if rest > 0 else None
     from ..overlay import write_overlay, write_trajectory_plot
 
     table = read_csv(out / "kinematics.csv")
