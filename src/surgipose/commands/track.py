@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -96,6 +97,12 @@ def run_track(args):
     # the coarse search (first frame, re-initialisations, re-checks) is a few seconds each time: without it
     rest = summary["seconds_tracking"] - summary["seconds_per_stage"].get("coarse", 0.0)
     summary["fps_excluding_coarse"] = summary["frames"] / rest if rest > 0 else None
+    from ..render import kernels_compiled
+
+    summary["kernels_compiled"] = kernels_compiled()
+    if summary["kernels_compiled"]:
+        print(f"note: this run compiled {summary['kernels_compiled']} numba kernels (a fresh install's first run; "
+              f"they are cached now): its timings include that compilation", file=sys.stderr)
     from ..overlay import write_overlay, write_trajectory_plot
 
     table = read_csv(out / "kinematics.csv")
