@@ -85,8 +85,6 @@ def make_views(camera: Camera, mask: np.ndarray, image: np.ndarray | None, dista
     """Two crops of one frame: the whole mask (shaft axis) and the distal end (wrist, jaws).
     -> (list of K tensors, list of Observations, list of windows)."""
     Ks, obs, wins = [], [], []
-    if image is not None:
-        image = _float_image(image)          # once for both crops
     px = np.nonzero(mask)
     for win, size in ((mask_window(mask, margin=1.1, pixels=px), full_size), (distal_window(mask, pixels=px), distal_size)):
         o, K, _ = make_observation(camera, mask, image, win, size, dtype)
