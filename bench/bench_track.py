@@ -10,7 +10,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -57,7 +56,7 @@ def main():
     renderer = PrimitiveRenderer(model, get_primitives(model))
     fine = MeshRenderer(model) if a.fine == "mesh" else None
     w, h = (int(x) for x in a.size.lower().split("x"))
-    cam = Camera(np.array([[a.fx, 0, (w - 1) / 2], [0, a.fx, (h - 1) / 2], [0, 0, 1]]), w, h, np.zeros(5), "bench")
+    cam = Camera.pinhole(w, h, a.fx, name="bench")
     hdr = ["trajectory", "masks", "ADE_mm", "FDE_mm", "z_mean_mm", "pitch_deg", "yaw_deg", "jaw_deg", "within_5", "twin_5", "reinit", "lost",
            "fps_total", "fps_median"]
     print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), init={a.init}, per-frame method={a.method}, fine={a.fine}")

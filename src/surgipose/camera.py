@@ -99,9 +99,18 @@ class Camera:
         return Camera(K, ow, oh, np.zeros(5), self.name + "_crop")
 
     @classmethod
+    def pinhole(cls, width: int, height: int, fx: float, fy: float | None = None, cx: float | None = None,
+                cy: float | None = None, name: str = "pinhole") -> "Camera":
+        """Distortion-free intrinsics; fy defaults to fx, the principal point to the image centre."""
+        fy = fx if fy is None else fy
+        cx = (width - 1) / 2.0 if cx is None else cx
+        cy = (height - 1) / 2.0 if cy is None else cy
+        return cls(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), width, height, np.zeros(5), name)
+
+    @classmethod
     def default(cls) -> "Camera":
         """Realistic 640x480 endoscope intrinsics (fx = fy = 900, principal point near centre)."""
-        return cls(np.array([[900.0, 0, 319.5], [0, 900.0, 239.5], [0, 0, 1]]), 640, 480, np.zeros(5), "default_endoscope")
+        return cls.pinhole(640, 480, 900.0, name="default_endoscope")
 
 
 def _distort(x, y, d):

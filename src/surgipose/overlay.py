@@ -27,7 +27,6 @@ def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera
     tmp = out_path.with_name(out_path.stem + ".partial" + out_path.suffix)
     rows = {int(f): i for i, f in enumerate(table.frame)}
     status = table.extras.get("status", np.array(["tracked"] * len(table), dtype=object))
-    K = torch.tensor(camera.K, dtype=torch.float64)
     st = RenderSettings(want_rgb=False, want_parts=False, want_depth=False)
     fps = 30.0
     if len(table) > 1 and np.isfinite(table.time_s).all() and np.ptp(table.time_s) > 0:
@@ -50,9 +49,7 @@ def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera
                            if hasattr(renderer, "footprint") else (0, 0, camera.width, camera.height))
                     if box is not None:          # render only the tool's box of the frame
                         x0, y0, x1, y1 = box
-                        Kc = K.clone()
-                        Kc[0, 2] -= x0
-                        Kc[1, 2] -= y0
+                        Kc = torch.tensor(camera.crop(x0, y0, x1 - x0, y1 - y0, (x1 - x0, y1 - y0)).K)
                         with torch.no_grad():            # float64 as given: the renderer reuses the footprint's FK
                             a = renderer.render(torch.tensor(T, dtype=torch.float64)[None],
                                                 torch.tensor(q, dtype=torch.float64)[None], Kc,

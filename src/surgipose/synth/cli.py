@@ -16,18 +16,13 @@ def _camera_args(p):
 
 
 def _camera(args):
-    import numpy as np
-
     from ..camera import Camera
 
     if args.camera:
         from ..camera_io import load_camera
 
         return load_camera(args.camera)
-    fy = args.fx if args.fy is None else args.fy
-    cx = (args.width - 1) / 2.0 if args.cx is None else args.cx
-    cy = (args.height - 1) / 2.0 if args.cy is None else args.cy
-    return Camera(np.array([[args.fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), args.width, args.height, np.zeros(5), "synth_endoscope")
+    return Camera.pinhole(args.width, args.height, args.fx, args.fy, args.cx, args.cy, "synth_endoscope")
 
 
 def register(sub):
