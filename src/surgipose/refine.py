@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from .geometry import axis_angle_to_matrix
+from .geometry import axis_angle_to_matrix, rotvec_to_matrix
 from .objective import LossWeights, Observation, hard_iou_of, loss_terms, total_loss
 from .render.base import RenderOutput, RenderSettings
 
@@ -300,23 +300,32 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
 
     contour = cfg.w_contour > 0 and getattr(renderer, "supports_contour", False)
     if analytic:
-        # normal equations straight from the kernel (exact derivatives, no J in memory)
+        # normal equations straight from the kernel (exact derivatives, no J in memory); the state is
+        # numpy float64 throughout (no per-iteration tensor conversions)
+        prep = []
+        for k, o in views:
+            v = o.valid.double().numpy() if o.valid is not None else np.ones(tuple(o.mask.shape))
+            npx = max(float(v.sum()), 1.0)
+            use_rgb = cfg.w_rgb > 0 and o.rgb is not None
+            prep.append((k.numpy(), o.mask.numpy(), (o.rgb * o.mask[..., None]).numpy() if use_rgb else None, v,
+                         math.sqrt(cfg.w_sil / (npx * nv)), math.sqrt(cfg.w_rgb / (3 * npx * nv)) if use_rgb else 0.0))
+
         def lm_eval(T, q, want_j):
             JtJ, g, cost, img, alphas = np.zeros((9, 9)), np.zeros(9), 0.0, 0.0, []
-            for k, o in views:
-                v = o.valid.double() if o.valid is not None else torch.ones_like(o.mask)
-                npx = float(v.sum().clamp_min(1))
-                use_rgb = cfg.w_rgb > 0 and o.rgb is not None
-                tgt = (o.rgb * o.mask[..., None]).numpy() if use_rgb else None
+            for k, m, tgt, v, ws, wr in prep:
                 extra = {"w_contour": cfg.w_contour, "terms": {}} if contour else {}
-                a, b, c, al = renderer.gauss_newton(T.numpy(), q.numpy(), k.numpy(), o.mask.numpy(), tgt, v.numpy(),
-                                                    math.sqrt(cfg.w_sil / (npx * nv)),
-                                                    math.sqrt(cfg.w_rgb / (3 * npx * nv)) if use_rgb else 0.0,
-                                                    want_j, cfg.render.sigma_px, cfg.render.depth_tau, **extra)
+                a, b, c, al = renderer.gauss_newton(T, q, k, m, tgt, v, ws, wr, want_j, cfg.render.sigma_px,
+                                                    cfg.render.depth_tau, **extra)
                 JtJ, g, cost = JtJ + a, g + b, cost + c
                 img += c - extra["terms"].get("contour", 0.0) if contour else c
                 alphas.append(torch.from_numpy(al))
             return (JtJ, g) if want_j else None, cost, (alphas, img)
+
+        def step(T, q, dx):
+            Tn = T.copy()
+            Tn[:3, :3] = rotvec_to_matrix(dx[:3]) @ T[:3, :3]
+            Tn[:3, 3] += dx[3:6]
+            return Tn, lim.project(q + dx[6:9])
     else:
         h = torch.tensor([cfg.steps[0]] * 3 + [cfg.steps[1]] * 2 + [cfg.steps[2]] + [cfg.steps[3]] * 3, dtype=dtype)
 
@@ -335,13 +344,17 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 ne = ((J.T @ J).numpy(), (J.T @ r).numpy())
             return ne, float(r @ r), ([o.alpha[0] for o in outs], float(r @ r))
 
+        def step(T, q, dx):
+            Tn, qn = _apply(T, q, torch.from_numpy(dx)[None])
+            return Tn[0], lim.project(qn)[0]
+
     if cfg.w_prior_q > 0:            # joint prior: r_p = sqrt(w) (q - q0), J_p = sqrt(w) on the joint columns
         qr = q0.numpy().copy()
         lm_eval_img, w_p = lm_eval, cfg.w_prior_q
 
         def lm_eval(T, q, want_j):
             ne, cost, alphas = lm_eval_img(T, q, want_j)
-            d = q.numpy() - qr
+            d = np.asarray(q) - qr
             if ne is not None:
                 JtJ, g = ne[0].copy(), ne[1].copy()
                 JtJ[6:, 6:] += w_p * np.eye(3)
@@ -351,7 +364,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
 
     lam = cfg.lam0
     hist, reason, it = [], "max_iters", 0
-    Tc, qc = T0, q0
+    Tc, qc = (T0.numpy(), q0.numpy()) if analytic else (T0, q0)
     with torch.no_grad():
         ne, cost, (alphas, img_cost) = lm_eval(Tc, qc, cfg.max_iters > 0)     # max_iters 0: the cost alone
         hist.append(cost)
@@ -367,13 +380,12 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
-                Tn, qn = _apply(Tc, qc, torch.from_numpy(dx)[None])
-                qn = lim.project(qn)
+                Tn, qn = step(Tc, qc, dx)
                 # the analytic pass gives the next normal equations with the cost (the last needs none)
-                ne_n, cn, al_n = lm_eval(Tn[0], qn[0], analytic and it < cfg.max_iters)
+                ne_n, cn, al_n = lm_eval(Tn, qn, analytic and it < cfg.max_iters)
                 if math.isfinite(cn) and cn < cost:
                     rel = (cost - cn) / max(cost, 1e-30)
-                    Tc, qc, cost, ne, (alphas, img_cost) = Tn[0], qn[0], cn, ne_n, al_n
+                    Tc, qc, cost, ne, (alphas, img_cost) = Tn, qn, cn, ne_n, al_n
                     lam = max(lam / 3, 1e-7)
                     improved = True
                     break
@@ -391,6 +403,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
             for k, v in loss_terms(RenderOutput(al[None], None, None, None), o, LossWeights(rgb=0.0)).items():
                 terms[k] = terms.get(k, 0.0) + v / nv
         terms["hard_iou"] = torch.tensor([hard_iou_of(alphas[-1], views[-1][1])])
+    Tc, qc = torch.as_tensor(Tc), torch.as_tensor(qc)
     ok = np.array([math.isfinite(cost) and bool(torch.isfinite(Tc).all()) and float(Tc[2, 3]) > 0])
     # loss: the image residual cost alone (no prior, no contour term), comparable across calls
     return RefineResult(Tc[None], qc[None], torch.tensor([img_cost]), terms, np.array(hist)[:, None], np.array([it]),

@@ -623,13 +623,13 @@ def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, 
     T_sl, screws = model.fk_links_jac(q0, links)
     P = len(li)
     M = np.zeros((nB, P, 6, 9))
-    ends = np.zeros((2, nB, P, 3))
     Tp = T_sl[:, li]                                                   # (B, P, 4, 4)
     R0, t0 = T0[:, :3, :3], T0[:, :3, 3]
-    for e, pl in enumerate((a_l, b_l)):
-        p_s = np.einsum("bpij,pj->bpi", Tp[..., :3, :3], pl) + Tp[..., :3, 3]     # shaft frame
-        ends[e] = np.einsum("bij,bpj->bpi", R0, p_s) + t0[:, None]
-        M[:, :, 3 * e:3 * e + 3] = ToolModel.point_jacobians(R0, p_s, screws, li)
+    p_s = np.einsum("bpij,epj->ebpi", Tp[..., :3, :3], np.stack([a_l, b_l])) + Tp[None, ..., :3, 3]   # shaft frame
+    ends = np.einsum("bij,ebpj->ebpi", R0, p_s) + t0[None, :, None]
+    if want_j:                                                # both ends' d X / d x in one pass
+        J = ToolModel.point_jacobians(R0, np.concatenate([p_s[0], p_s[1]], 1), screws, np.concatenate([li, li]))
+        M[:, :, 0:3], M[:, :, 3:6] = J[:, :P], J[:, P:]
     A = np.ascontiguousarray(ends[0])
     Bv = np.ascontiguousarray(ends[1])
     H, W = mask.shape
