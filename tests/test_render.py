@@ -303,6 +303,32 @@ def test_lm_joint_prior_holds_joints(tool):
     assert np.abs(held.q[0].numpy() - q0).max() < 0.01
 
 
+def test_lm_holds_the_jaws_at_contact(tool):
+    """LMConfig.jaw_min (default 0: the jaws touch): a silhouette of jaws squeezed past contact
+    (interpenetrating, jaw -0.25 rad) pulls a fit without the floor below 0, never one with it (single
+    and batched LM); the floor is the model's limit when it is lower than that."""
+    from surgipose.crop import make_views
+    from surgipose.joints import q_dvrk_to_model, q_model_to_dvrk
+    from surgipose.refine import LMConfig, fit_limits, refine_lm, refine_lm_batch
+
+    cam, Tgt, _ = _scene(tool)
+    qs = q_dvrk_to_model(np.array([0.3, 0.2, -0.25]))
+    mask = mesh_mask(tool, Tgt, qs, cam.K, cam.height, cam.width, max_faces=None)
+    Ks, obs, _ = make_views(cam, mask, None, 128, 96)
+    q0 = q_dvrk_to_model(np.array([0.3, 0.2, -0.1]))       # (held: projected to contact first)
+    r = tool_renderer(tool)
+    free_cfg, held_cfg = LMConfig(max_iters=10, jaw_min=None), LMConfig(max_iters=10)
+    free = refine_lm(r, tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), free_cfg)
+    held = refine_lm(r, tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), held_cfg)
+    assert q_model_to_dvrk(free.q[0].numpy())[2] < -0.2
+    assert q_model_to_dvrk(held.q[0].numpy())[2] >= -1e-9
+    _, qb, _ = refine_lm_batch(r, tool, Ks, obs, Tgt[None], q0[None], held_cfg)
+    assert q_model_to_dvrk(qb[0])[2] >= -1e-9
+    assert fit_limits(tool, held_cfg).jaw[0] == 0.0
+    assert fit_limits(tool, free_cfg) == tool.spec.limits
+    assert fit_limits(tool, LMConfig(jaw_min=-1.0)) == tool.spec.limits
+
+
 def tool_renderer(tool):
     return PrimitiveRenderer(tool, get_primitives(tool), "numba")
 

@@ -238,6 +238,11 @@ class LMConfig:
     tol: float = 1e-7                 # stop when the relative cost decrease is below tol
     jacobian: str = "analytic"        # "analytic" (renderers with a Gauss-Newton kernel) or "fd"
     w_prior_q: float = 0.0            # weight of |q - q_ref|^2 (rad^2): holds joints the image cannot see
+    # the jaws touch at jaw = 0 (both tool models' closed pose); a silhouette cannot show them closing
+    # further (the render would interpenetrate, so an eroded mask is "explained" by squeezing the jaws:
+    # -4 deg on average over closed-jaw frames of noisy masks), so the fit holds jaw >= jaw_min
+    # (None: down to the dVRK limit, -20 deg)
+    jaw_min: float | None = 0.0
     steps: tuple = (5e-4, 2e-5, 4e-5, 1e-3)     # FD steps: rotation rad, lateral m, depth m, joints rad
     w_sil: float = 1.0
     w_rgb: float = 0.0
@@ -252,6 +257,15 @@ class LMConfig:
     def uses_rgb(self) -> bool:
         """Whether the fit reads the colour crop (callers can skip making it otherwise)."""
         return self.w_rgb > 0
+
+
+def fit_limits(model, cfg: LMConfig):
+    """The joint limits a Levenberg-Marquardt fit keeps to: the model's coupled dVRK limits with the
+    jaw held at ``cfg.jaw_min`` or above."""
+    lim = model.spec.limits
+    if cfg.jaw_min is None or cfg.jaw_min <= lim.jaw[0]:
+        return lim
+    return replace(lim, jaw=(min(float(cfg.jaw_min), lim.jaw[1]), lim.jaw[1]))
 
 
 def _apply(T0: torch.Tensor, q0: torch.Tensor, x: torch.Tensor):
@@ -291,7 +305,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
     if T0[2, 3] <= 0:
         raise RefineError("the hypothesis puts the tool behind the camera (z <= 0)")
 
-    lim = model.spec.limits
+    lim = fit_limits(model, cfg)
     q0 = lim.project(q0)
     nv = len(views)
     analytic = (getattr(renderer, "has_gauss_newton", False) and cfg.jacobian == "analytic"
@@ -426,7 +440,7 @@ def refine_lm_batch(renderer, model, K, obs, T0, q0, cfg: LMConfig | None = None
         v = o.valid.double().numpy() if o.valid is not None else np.ones(tuple(o.mask.shape))
         views.append((k.numpy().reshape(3, 3), o.mask.double().numpy(), v, max(float(v.sum()), 1.0)))
     nv = len(views)
-    lim = model.spec.limits
+    lim = fit_limits(model, cfg)
     T = np.array(T0, dtype=np.float64).reshape(-1, 4, 4)
     q = lim.project(np.array(q0, dtype=np.float64).reshape(-1, 3))
     nB = len(T)
