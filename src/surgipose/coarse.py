@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -438,13 +439,22 @@ def pitch_swaps(model, T, q, deltas) -> list:
 def _joint_grid_scores(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):
     """Wrist pitch x yaw x jaw grid (within the limits) at a fixed shaft pose, plus ``q`` last, scored
     forward-only -> (grid (N, 3), scores (N,))."""
-    grid = [q_dvrk_to_model(np.array([p, y, j])) for p in np.radians(cfg.grid_pitch_deg)
-            for y in np.radians(cfg.grid_yaw_deg) for j in np.radians(cfg.grid_jaw_deg)]
-    grid = np.array([g for g in grid if model.spec.limits.contains(g)] + [q])
+    grid = np.concatenate([_joint_grid(tuple(cfg.grid_pitch_deg), tuple(cfg.grid_yaw_deg), tuple(cfg.grid_jaw_deg),
+                                       model.spec.limits), np.asarray(q, float)[None]])
     Tb = np.broadcast_to(T, (len(grid), 4, 4))
     sc = score(renderer, obs, K, torch.tensor(Tb, dtype=torch.float32), torch.tensor(grid, dtype=torch.float32),
                weights)
     return grid, sc
+
+
+@lru_cache(maxsize=8)
+def _joint_grid(pitch_deg: tuple, yaw_deg: tuple, jaw_deg: tuple, limits) -> np.ndarray:
+    """Model joints (N, 3) of the dVRK pitch x yaw x jaw grid inside ``limits`` (built once per grid)."""
+    d = np.radians(np.array([(p, y, j) for p in pitch_deg for y in yaw_deg for j in jaw_deg], float))
+    g = q_dvrk_to_model(d)
+    g = g[limits.contains(g)]
+    g.flags.writeable = False
+    return g
 
 
 def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):
