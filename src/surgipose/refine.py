@@ -268,6 +268,15 @@ def fit_limits(model, cfg: LMConfig):
     return replace(lim, jaw=(min(float(cfg.jaw_min), lim.jaw[1]), lim.jaw[1]))
 
 
+def _apply_np(T, q, dx, lim):
+    """numpy float64 states T (..., 4, 4), q (..., 3) with increments dx (..., 9) = [omega, dt, dq]
+    applied (R = Exp(omega) R, t = t + dt, q = q + dq, projected onto ``lim``) -> new (T, q)."""
+    Tn = np.array(T, dtype=np.float64)
+    Tn[..., :3, :3] = rotvec_to_matrix(dx[..., :3]) @ Tn[..., :3, :3]
+    Tn[..., :3, 3] += dx[..., 3:6]
+    return Tn, lim.project(q + dx[..., 6:9])
+
+
 def _apply(T0: torch.Tensor, q0: torch.Tensor, x: torch.Tensor):
     """states (N, 9) increments [omega(3), t(3), dq(3)] on (T0, q0) -> (T (N,4,4), q (N,3))."""
     R = axis_angle_to_matrix(x[:, :3]) @ T0[:3, :3]
@@ -336,10 +345,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
             return (JtJ, g) if want_j else None, cost, (alphas, img)
 
         def step(T, q, dx):
-            Tn = T.copy()
-            Tn[:3, :3] = rotvec_to_matrix(dx[:3]) @ T[:3, :3]
-            Tn[:3, 3] += dx[3:6]
-            return Tn, lim.project(q + dx[6:9])
+            return _apply_np(T, q, dx, lim)
     else:
         h = torch.tensor([cfg.steps[0]] * 3 + [cfg.steps[1]] * 2 + [cfg.steps[2]] + [cfg.steps[3]] * 3, dtype=dtype)
 
@@ -430,8 +436,6 @@ def refine_lm_batch(renderer, model, K, obs, T0, q0, cfg: LMConfig | None = None
     steps, while one kernel pass per view and iteration serves them all.  ``T0`` (B, 4, 4), ``q0``
     (B, 3) -> (T (B, 4, 4), q (B, 3), image cost (B,)) as float64 numpy; states put behind the camera
     get cost inf.  The coarse estimator uses it to widen the basin of many hypotheses cheaply."""
-    from .geometry import rotvec_to_matrix
-
     if not (getattr(renderer, "has_gauss_newton", False) and hasattr(renderer, "gauss_newton_batch")):
         raise RefineError(f"{type(renderer).__name__} has no batched Gauss-Newton kernel")
     cfg = cfg or LMConfig()
@@ -464,10 +468,7 @@ def refine_lm_batch(renderer, model, K, obs, T0, q0, cfg: LMConfig | None = None
         d = np.maximum(np.einsum("bii->bi", JtJ[idx]), 1e-12)
         A = JtJ[idx] + lam[idx, None, None] * (d[:, :, None] * np.eye(9))
         dx = -np.linalg.solve(A + 1e-15 * np.eye(9), g[idx][..., None])[..., 0]
-        Tn = T[idx].copy()
-        Tn[:, :3, :3] = rotvec_to_matrix(dx[:, :3]) @ T[idx, :3, :3]
-        Tn[:, :3, 3] += dx[:, 3:6]
-        qn = lim.project(q[idx] + dx[:, 6:9])
+        Tn, qn = _apply_np(T[idx], q[idx], dx, lim)
         Jn, gn, cn = evaluate(Tn, qn, True)
         ok = cn < cost[idx]
         acc = idx[ok]
