@@ -113,6 +113,55 @@ def test_overlay_video_and_trajectory_plot(tmp_path, builtin_tool, video):
     assert png.stat().st_size > 10_000 and not (tmp_path / "trajectory.partial.png").exists()
 
 
+@pytest.mark.parametrize("win_at,expected", [(None, [0, 10, 30]), (10, [0, 10, 15, 25])])
+def test_joint_recheck_gap_doubles_until_a_search_wins(tmp_path, builtin_tool, video, monkeypatch, win_at, expected):
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    calls, now = [], []
+
+    def mask(i):
+        now.append(i)
+        return ms[i]
+
+    def recheck(renderer, model, camera, mask, win, Ks, obs, T, q, ccfg):
+        frame = now[-1]
+        calls.append(frame)
+        return (T, q, 0.0, 1.0) if frame == win_at else None      # a "win": cost 0 at the tracked state
+
+    monkeypatch.setattr(trk, "joint_recheck", recheck)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 45), mask,
+                            tmp_path / "k.csv", trk.TrackConfig(twin_frames=0, joint_recheck_every=5), initial=(gt.T_camera_shaft[0], gt.q[0]))
+    assert summ["status_counts"]["tracked"] == 45
+    assert calls == expected           # gaps 5, 10, 20 ... frames; back to 5 after a win
+    assert summ["joint_checks"] == {"run": len(expected), "kept": int(win_at is not None)}
+
+
+def test_frames_without_rgb_when_nothing_reads_colour(video):
+    from dataclasses import replace
+
+    from surgipose.track import TrackConfig
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    full = list(iter_frames(paths["video"]))
+    bare = list(iter_frames(paths["video"], rgb=False))
+    assert [(i, t) for i, _, t in bare] == [(i, t) for i, _, t in full] and all(f is None for _, f, _ in bare)
+    assert full[0][1].shape == (cam.height, cam.width, 3)
+    cfg = TrackConfig()
+    assert not cfg.needs_rgb          # the default fits silhouettes (track's CLI then skips the conversion)
+    assert TrackConfig(method="adam").needs_rgb and TrackConfig(coarse=replace(cfg.coarse, mode="paper")).needs_rgb
+    assert TrackConfig(exact_lm=replace(cfg.exact_lm, w_rgb=0.1)).needs_rgb
+    assert not TrackConfig(method="adam", use_rgb=False).needs_rgb
+
+
 def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_tool, video, capsys):
     """The tool out of view (no masks) for one second, a wrong mask, then a truncated video: no crash,
     honest statuses, tracking resumes after the gap, and what was written is kept."""

@@ -44,7 +44,9 @@ class TrackConfig:
                                        # frame; a re-initialisation costing more than lost_factor x max_cost, or
                                        # more than lost_factor x the recent tracked frames' median cost, is "lost"
     recent_floor: float = 5e-4         # ... that median taken as at least this
-    joint_recheck_every: int = 10      # frames between wrist / jaw searches at the tracked pose (0: never)
+    joint_recheck_every: int = 10      # frames between wrist / jaw searches at the tracked pose (0: never);
+    joint_recheck_max: int = 80        # ... each search the track survives doubles that gap, up to this (a
+                                       # re-initialisation or a search that wins resets it)
     joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
     twin_frames: int = 10              # after a re-initialisation the 180-degree roll twin is tracked beside it
                                        # for this many frames and the lower summed cost wins (0: off); those rows
@@ -73,6 +75,13 @@ class TrackConfig:
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
+
+    @property
+    def needs_rgb(self) -> bool:
+        """Whether any step reads the colour frame (the default fits silhouettes only, so a caller can
+        skip converting and undistorting every video frame)."""
+        return self.use_rgb and (self.method != "lm" or self.coarse.score_rgb or self.coarse.mode == "paper"
+                                 or any(c.uses_rgb for c in (self.lm, self.fine_lm, self.exact_lm)))
 
 
 QUALITY_COLS = ["status", "loss", "iou", "iterations", "ms"]
@@ -116,6 +125,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     recent = []          # costs of the last tracked frames (what this video's fits usually cost)
     last_coarse = last_joint = -10**9
     recheck_gap = cfg.recheck_every
+    joint_gap = cfg.joint_recheck_every
     was_suspect = False  # the last frame's fit was suspect (the next one is not excused)
     twin = None          # the 180-degree roll twin followed beside a fresh re-initialisation
     pending = []         # rows held back until that is decided
@@ -144,7 +154,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     twin["gap"] = True
             else:
                 allow = idx - last_coarse >= recheck_gap
-                jc = cfg.joint_recheck_every > 0 and idx - last_joint >= cfg.joint_recheck_every
+                jc = cfg.joint_recheck_every > 0 and idx - last_joint >= joint_gap
+                kept0 = stage.get("n_joint_kept", 0)
                 consecutive = prev is not None and prev_ok == idx - 1
                 usual = max(float(np.median(recent)), cfg.recent_floor) if recent else None
                 status, T, q, loss, iou, nit, ran, search_new = _one(
@@ -161,6 +172,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     recent = (recent + [loss])[-15:]
                 if jc or ran:
                     last_joint = idx
+                    joint_gap = (cfg.joint_recheck_every if ran or stage.get("n_joint_kept", 0) > kept0
+                                 else min(2 * joint_gap, max(cfg.joint_recheck_max, cfg.joint_recheck_every)))
                 if ran:
                     last_coarse = idx
                     recheck_gap = (min(2 * recheck_gap, cfg.recheck_max) if status == "tracked"
@@ -232,9 +245,11 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             writer.write_row(r)
         writer.close()
     n = int(sum(stats.values()))
+    checks = {"run": int(stage.pop("n_joint_checks", 0)), "kept": int(stage.pop("n_joint_kept", 0))}
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
+            "joint_checks": checks,        # wrist / jaw re-checks run, and how many replaced the track
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
 
@@ -299,7 +314,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     if b is not None and fine is not None:
                         b = finish(b[0], b[1], 0)
                     add("joint_check", tj)
+                    stage["n_joint_checks"] = stage.get("n_joint_checks", 0) + 1
                     if b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou:
+                        stage["n_joint_kept"] = stage.get("n_joint_kept", 0) + 1
                         tracked = ("tracked", b[0], b[1], b[2], b[3], tracked[5])
                         search_out = None            # the search state no longer matches
                 # a suspect fit is re-checked with the coarse estimator at most every recheck_every

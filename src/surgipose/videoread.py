@@ -57,8 +57,11 @@ def probe(path: str | os.PathLike) -> VideoInfo:
         c.close()
 
 
-def iter_frames(path: str | os.PathLike, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray, float]]:
-    """Yield ``(index, rgb, time_s)`` for frames ``start <= index < stop``, decoding in order."""
+def iter_frames(path: str | os.PathLike, start: int = 0, stop: int | None = None,
+                rgb: bool = True) -> Iterator[tuple[int, np.ndarray | None, float]]:
+    """Yield ``(index, rgb, time_s)`` for frames ``start <= index < stop``, decoding in order
+    (``rgb=False``: every frame is still decoded, which finds damage and the frame count, but the
+    image is None)."""
     c = _open(path)
     try:
         s = c.streams.video[0]
@@ -78,7 +81,7 @@ def iter_frames(path: str | os.PathLike, start: int = 0, stop: int | None = None
             if i < start:
                 continue
             t = fr.pts * tb if fr.pts is not None and tb else i / fps
-            yield i, fr.to_ndarray(format="rgb24"), float(t)
+            yield i, fr.to_ndarray(format="rgb24") if rgb else None, float(t)
     finally:
         c.close()
 

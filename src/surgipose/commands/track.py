@@ -60,7 +60,7 @@ def run_track(args):
     from ..masks import MaskSource
     from ..smooth import SmoothConfig
     from ..table import read_csv
-    from ..track import track_frames
+    from ..track import TrackConfig, track_frames
     from ..videoread import iter_frames, probe
 
     smooth = getattr(args, "smooth", 0)
@@ -79,10 +79,13 @@ def run_track(args):
     n = info.n_frames if info.n_frames > 0 else None
     t0 = time.perf_counter()
     bar = tqdm(total=args.max_frames or n, unit="frame", desc="track")
+    cfg = TrackConfig()
+    rgb = cfg.needs_rgb          # the default fits silhouettes: no frame is converted or undistorted
     summary = track_frames(renderer, model, cam.undistorted(),
-                           ((i, cam.undistort_image(f), t) for i, f, t in iter_frames(args.video, 0, args.max_frames)),
+                           ((i, cam.undistort_image(f) if rgb else None, t)
+                            for i, f, t in iter_frames(args.video, 0, args.max_frames, rgb=rgb)),
                            lambda i: _undistorted_mask(cam, masks[i]),
-                           out / "kinematics.csv", resume=args.resume, progress=bar, fine=fine)
+                           out / "kinematics.csv", cfg, resume=args.resume, progress=bar, fine=fine)
     bar.close()
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
                    refine_renderer=args.refine_renderer,
