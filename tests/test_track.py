@@ -144,6 +144,37 @@ def test_joint_recheck_gap_doubles_until_a_search_wins(tmp_path, builtin_tool, v
     assert summ["joint_checks"] == {"run": len(expected), "kept": int(win_at is not None)}
 
 
+@pytest.mark.parametrize("grace,expected", [(1, [8]), (0, [7])])
+def test_a_suspect_fit_after_a_one_frame_mask_gap_waits_for_the_next_frame(tmp_path, builtin_tool, video,
+                                                                           monkeypatch, grace, expected):
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, calls = [], []
+
+    def mask(i):
+        now.append(i)
+        return None if i == 6 else ms[i]
+
+    suspect, coarse = trk._suspect, trk.coarse_estimate
+    monkeypatch.setattr(trk, "_suspect", lambda cfg, usual: 1e-12 if now[-1] in (7, 8) else suspect(cfg, usual))
+    monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: calls.append(now[-1]) or coarse(*a, **k))
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, gap_grace=grace, lost_factor=1e12)   # frames 7, 8: suspect, not far off
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 10), mask, tmp_path / "k.csv", cfg,
+                     initial=(gt.T_camera_shaft[0], gt.q[0]))
+    assert calls == expected           # after the gap the search waits for a second suspect frame
+    est = read_csv(tmp_path / "k.csv")
+    st = list(est.extras["status"])
+    assert st[6] == "no_mask" and all(s in ("tracked", "reinitialised") for s in st[7:])
+
+
 def test_frames_without_rgb_when_nothing_reads_colour(video):
     from dataclasses import replace
 

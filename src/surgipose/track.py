@@ -55,6 +55,9 @@ class TrackConfig:
     twin_usual_factor: float = 1.5     # ... and its mean cost at most this x the recent tracked frames' median
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
+    gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
+                                       # mask, and a good frame before them, waits for the next frame before the
+                                       # coarse search like one right after a good frame (0: never)
     min_mask_px: int = 30
     fill_holes: float = 0.01           # enclosed mask holes up to this fraction of its area are filled (0: off)
     use_rgb: bool = True
@@ -160,7 +163,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 usual = max(float(np.median(recent)), cfg.recent_floor) if recent else None
                 status, T, q, loss, iou, nit, ran, search_new = _one(
                     renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg, allow, stage, jc, fine,
-                    mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect)
+                    mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect,
+                    suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
+                                and not was_suspect))
                 # one suspect frame after a good one (a bad mask, most often) is reported as it is and
                 # the coarse search waits for the next; one far worse than that is no state to start from
                 suspect = _suspect(cfg, usual)
@@ -256,7 +261,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
-         usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False):
+         usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
+         suspect_ok: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -265,7 +271,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ``usual_cost``: what recent tracked frames cost (a re-initialisation far above it is "lost").
     ``glitch_ok``: the frame before tracked well, so a suspect fit is returned as it is and one
     that does not fit at all is "lost", without the coarse search: a single bad mask (a spill, a
-    bloat, a part missing) is common, and the search runs if the next frame is no better."""
+    bloat, a part missing) is common, and the search runs if the next frame is no better.
+    ``suspect_ok``: the same for a suspect fit that is not far off (after a short mask gap, whose
+    frame has no velocity and an older start); one that does not fit runs the search."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -326,7 +334,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 suspect = _suspect(cfg, usual_cost)
                 far = tracked[3] > cfg.lost_factor * suspect
                 if (cfg.method != "lm" or tracked[3] <= suspect or glitch_ok
-                        or (not allow_recheck and not far)):
+                        or ((suspect_ok or not allow_recheck) and not far)):
                     return (*tracked, False, search_out)
         except (RefineError, ValueError):
             pass
