@@ -34,8 +34,9 @@ def distal_window(mask: np.ndarray, shaft_width_px: float | None = None, extent:
     border = (xs == 0) | (ys == 0) | (xs == W - 1) | (ys == H - 1)
     entry = np.array([xs[border].mean(), ys[border].mean()]) if border.any() else None
     k = max(1, len(xs) // 30000)          # the statistics below from at most ~60k pixels (HD masks are large)
-    pts = np.stack([xs[::k], ys[::k]], 1).astype(float)
-    c = pts.mean(0)
+    xk, yk = xs[::k], ys[::k]
+    pts = np.stack([xk, yk], 1).astype(float)
+    c = np.array([xk.mean(), yk.mean()])      # integer sums: exact (and faster than a column mean)
     X = pts - c
     _, _, Vt = np.linalg.svd(X[:: max(1, len(X) // 4000)], full_matrices=False)
     ax = Vt[0]
@@ -44,7 +45,8 @@ def distal_window(mask: np.ndarray, shaft_width_px: float | None = None, extent:
     if shaft_width_px is None:
         shaft_width_px = max(3.0, len(xs) / length)
     if entry is not None:
-        dist = np.linalg.norm(pts - entry, axis=1)
+        dx, dy = pts[:, 0] - entry[0], pts[:, 1] - entry[1]
+        dist = np.sqrt(dx * dx + dy * dy)
         far = pts[dist >= np.percentile(dist, 99.5)].mean(0)
     else:
         ends = [pts[s <= np.percentile(s, 0.5)].mean(0), pts[s >= np.percentile(s, 99.5)].mean(0)]
