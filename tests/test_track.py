@@ -326,6 +326,35 @@ def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tm
     assert roll(read_csv(tmp_path / "o.csv"), 0) > 150.0
 
 
+def test_twin_replaces_the_track_only_if_it_still_fits_better_once_both_converge(tmp_path, builtin_tool, video,
+                                                                                monkeypatch):
+    """The first frame starts at the truth; the summed tracked costs are made to favour the twin
+    (twin_gain huge). Refined to convergence on the last frame the truth fits better, so the track
+    stays; without that check the twin replaces it."""
+    import surgipose.track as trk
+    from surgipose.coarse import CoarseResult
+    from surgipose.geometry import rotation_angle
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt = read_csv(paths["gt"])
+    T0, q0 = gt.T_camera_shaft[0], gt.q[0]
+    monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: CoarseResult(T0, q0, 1e-3, 0.95, 1, 0.0, None))
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    ms = MaskSource(paths["masks"])
+    roll = lambda est, i: np.degrees(rotation_angle(est.T_camera_shaft[i][:3, :3], gt.T_camera_shaft[i][:3, :3]))
+    for polish, flipped in ((15, False), (0, True)):
+        cfg = trk.TrackConfig(twin_frames=6, twin_gain=1e9, twin_usual_factor=1e9, twin_polish_iters=polish)
+        out = tmp_path / f"k{polish}.csv"
+        trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 8), lambda i: ms[i], out, cfg)
+        est = read_csv(out)
+        assert (min(roll(est, i) for i in range(8)) > 150.0) if flipped else (max(roll(est, i) for i in range(8)) < 10.0)
+
+
 def test_suspect_threshold_follows_what_the_video_costs():
     """A fit is suspect above 2x what this video's tracked frames cost (floored), so that on clean
     masks (costs ~1e-5) a drift into a wrong basin is caught long before the cost a noisy mask has;

@@ -53,6 +53,8 @@ class TrackConfig:
                                        # are written when it is decided
     twin_gain: float = 0.9             # ... the twin replaces the track when its summed cost is below twin_gain x the track's
     twin_usual_factor: float = 1.5     # ... and its mean cost at most this x the recent tracked frames' median
+    twin_polish_iters: int = 15        # ... and only when, both refined to convergence on the last of those frames
+                                       # (this many LM iterations), the twin still fits it better (0: no check)
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
@@ -226,7 +228,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 usual = twin["usual"]
                 if (twin["cost"] < cfg.twin_gain * twin["main"]         # the twin explains these frames better
                         and (usual is None                                    # and tracks well
-                             or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"]))):
+                             or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"]))
+                        and not _twin_vetoed(renderer, fine, model, camera, m, prev, twin["prev"], cfg, stage)):
                     for k, tw in twin["rows"]:
                         r = pending[k]
                         r.update(KinematicsTable.from_states(model, [r["frame"]], [r["time_s"]], tw[1][None],
@@ -394,6 +397,29 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
         return None
     return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
             float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
+
+
+def _twin_vetoed(renderer, fine, model, camera, mask, main, twin, cfg: TrackConfig, stage) -> bool:
+    """Whether the main track's state (T, q) on this frame, refined to convergence, fits it better than
+    the twin's refined the same way.  The tracked costs the twin is judged by come from a few LM
+    iterations per frame, so they also measure how far each track lags the motion: with exact masks
+    a lagging track in the right basin summed 30 % more than its twin (dvrk replay, whose true pose
+    fits 5-30 % better than its twin once converged)."""
+    if cfg.twin_polish_iters <= 0 or mask is None or main is None:
+        return False
+    t0 = time.perf_counter()
+    views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size)
+    lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4)
+    costs = []
+    for T, q in (main, twin):
+        try:
+            r = refine_lm(fine if fine is not None else renderer, model, views[0], views[1], torch.as_tensor(T),
+                          torch.as_tensor(q), lm)
+            costs.append(float(r.loss[0]) if r.ok[0] else np.inf)
+        except (RefineError, ValueError):
+            costs.append(np.inf)
+    stage["optimise"] += time.perf_counter() - t0
+    return costs[0] <= costs[1]
 
 
 def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode):
