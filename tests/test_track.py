@@ -193,6 +193,47 @@ def test_frames_without_rgb_when_nothing_reads_colour(video):
     assert not TrackConfig(method="adam", use_rgb=False).needs_rgb
 
 
+def test_overlay_contour_follows_the_lens_distortion(tmp_path, builtin_tool, video):
+    """With a distorted camera the estimate (undistorted geometry) is drawn where the tool lies in the
+    raw frame: the drawn contour hugs the distorted silhouette's outline, not the undistorted one."""
+    import cv2
+
+    from surgipose.overlay import write_overlay
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt = read_csv(paths["gt"])
+    est = read_csv(paths["gt"])
+    est.extras["status"] = np.array(["tracked"] * len(est), dtype=object)
+    dcam = Camera(cam.K, cam.width, cam.height, np.array([-1.2, 0.0, 0.0, 0.0, 0.0]))
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    ov = write_overlay(paths["video"], est, builtin_tool, r, dcam, tmp_path / "overlay.mp4")
+    f = next(iter_frames(ov))[1].astype(int)
+    drawn = (f[..., 1] > 180) & (f[..., 0] < 80) & (f[..., 2] < 80)
+    drawn[:40] = False                                   # the status text
+    import torch
+    a = r.render(torch.tensor(gt.T_camera_shaft[0])[None], torch.tensor(gt.q[0])[None], torch.tensor(cam.K),
+                 (cam.height, cam.width)).alpha[0].numpy() > 0.5
+    # the silhouette as the distorted camera sees it: each raw pixel looked up at its undistorted place
+    ys, xs = np.mgrid[0:cam.height, 0:cam.width]
+    und = cv2.undistortPoints(np.stack([xs, ys], -1).reshape(-1, 1, 2).astype(np.float64), cam.K, dcam.dist, P=cam.K)
+    u, v = np.round(und[:, 0, 0]).astype(int), np.round(und[:, 0, 1]).astype(int)
+    ok = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    ad = np.zeros(cam.height * cam.width, bool)
+    ad[ok] = a[v[ok], u[ok]]
+    ad = ad.reshape(cam.height, cam.width)
+    def dist_to_outline(m):              # mean distance (px) of the drawn pixels to the outline of m
+        edge = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        return float(cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)[drawn].mean())
+
+    assert drawn.sum() > 100
+    d_raw, d_und = dist_to_outline(ad), dist_to_outline(a)
+    assert d_raw < 1.0 and d_und > 2.0 * d_raw, (d_raw, d_und)   # on the distorted outline, not the other
+
+
 def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_tool, video, capsys):
     """The tool out of view (no masks) for one second, a wrong mask, then a truncated video: no crash,
     honest statuses, tracking resumes after the gap, and what was written is kept."""

@@ -15,8 +15,16 @@ from .table import KinematicsTable
 STATUS_BGR = {"tracked": (0, 220, 0), "reinitialised": (0, 200, 255), "lost": (0, 0, 255), "no_mask": (160, 160, 160)}
 
 
+def _distort_pixels(camera: Camera, uv: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of the undistorted image -> where they lie in the camera's raw (distorted) image."""
+    x = np.linalg.solve(camera.K, np.vstack([uv.T.astype(float), np.ones(len(uv))]))
+    return camera.project(x.T)
+
+
 def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera, out_path, progress=None) -> Path:
-    """Re-decode ``video`` and draw each frame's estimate; written to a temp file, then renamed."""
+    """Re-decode ``video`` and draw each frame's estimate; written to a temp file, then renamed.
+    ``camera`` is the video's own (with its distortion): the estimate lives in undistorted geometry
+    (same K), so its contour and axes are mapped through the distortion onto the raw frames."""
     import av
     import cv2
 
@@ -45,7 +53,7 @@ def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera
                 col = STATUS_BGR.get(label, (255, 255, 255))[::-1]
                 T, q = table.T_camera_shaft[i], table.q[i]
                 if np.isfinite(T).all() and np.isfinite(q).all():
-                    box = (renderer.footprint(T, q, camera.K, camera.height, camera.width)
+                    box = (renderer.footprint(T, q, camera.K, camera.height, camera.width)   # undistorted geometry
                            if hasattr(renderer, "footprint") else (0, 0, camera.width, camera.height))
                     if box is not None:          # render only the tool's box of the frame
                         x0, y0, x1, y1 = box
@@ -56,6 +64,9 @@ def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera
                                                 (y1 - y0, x1 - x0), st).alpha[0].numpy()
                         cs, _ = cv2.findContours((a > 0.5).astype(np.uint8), cv2.RETR_EXTERNAL,
                                                  cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
+                        if camera.has_distortion:
+                            cs = [np.round(d).astype(np.int32)[:, None, :]
+                                  for d in (_distort_pixels(camera, c[:, 0, :]) for c in cs) if np.isfinite(d).all()]
                         cv2.drawContours(img, cs, -1, col, 2)
                     Tt = table.T_camera_tooltip[i]
                     axes = Tt[:3, 3] + 0.006 * Tt[:3, :3].T       # 6 mm x (red), y (green), z (blue) axes

@@ -118,7 +118,7 @@ def run_track(args):
     if not getattr(args, "no_overlay", False):
         t1 = time.perf_counter()
         bar = tqdm(total=len(table), unit="frame", desc="overlay")
-        write_overlay(args.video, table, model, fine or renderer, cam.undistorted(), out / "overlay.mp4", progress=bar)
+        write_overlay(args.video, table, model, fine or renderer, cam, out / "overlay.mp4", progress=bar)
         bar.close()
         summary["seconds_overlay"] = time.perf_counter() - t1
     tmp = out / "summary.json.tmp"
