@@ -175,6 +175,50 @@ def test_a_suspect_fit_after_a_one_frame_mask_gap_waits_for_the_next_frame(tmp_p
     assert st[6] == "no_mask" and all(s in ("tracked", "reinitialised") for s in st[7:])
 
 
+@pytest.mark.parametrize("second", [True, False])
+def test_the_frame_after_a_suspect_one_also_starts_from_the_good_state_before_it(tmp_path, builtin_tool, video,
+                                                                                monkeypatch, second):
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, alts, fits = [], {}, []
+
+    def mask(i):
+        now.append(i)
+        return ms[i]
+
+    suspect, one, refine_lm = trk._suspect, trk._one, trk.refine_lm
+    monkeypatch.setattr(trk, "_suspect", lambda cfg, usual: 1e-12 if now[-1] == 5 else suspect(cfg, usual))
+
+    def spy(*a, **k):
+        alts[now[-1]] = k.get("alt")
+        return one(*a, **k)
+
+    def lm(renderer, model, Ks, obs, T, q, cfg):
+        fits.append((now[-1], np.asarray(T).copy()))
+        return refine_lm(renderer, model, Ks, obs, T, q, cfg)
+
+    monkeypatch.setattr(trk, "_one", spy)
+    monkeypatch.setattr(trk, "refine_lm", lm)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, lost_factor=1e12, second_start=second)   # frame 5: suspect, not far off
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 8), mask, tmp_path / "k.csv", cfg,
+                     initial=(gt.T_camera_shaft[0], gt.q[0]))
+    est = read_csv(tmp_path / "k.csv")
+    assert [f for f, a in alts.items() if a is not None] == ([6] if second else [])
+    if second:
+        np.testing.assert_allclose(alts[6][0], est.T_camera_shaft[4], atol=1e-9)     # frame 4's state
+        starts = [T for f, T in fits if f == 6]
+        assert any(np.allclose(T[:3, 3], est.T_camera_shaft[4][:3, 3]) for T in starts)   # and it was fitted
+    assert list(est.extras["status"]) == ["tracked"] * 8
+
+
 def test_frames_without_rgb_when_nothing_reads_colour(video):
     from dataclasses import replace
 

@@ -57,6 +57,7 @@ class TrackConfig:
                                        # (this many LM iterations), the twin still fits it better (0: no check)
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
+    second_start: bool = True          # a frame right after a suspect one also starts from the good state before it
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
                                        # mask, and a good frame before them, waits for the next frame before the
                                        # coarse search like one right after a good frame (0: never)
@@ -132,6 +133,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     recheck_gap = cfg.recheck_every
     joint_gap = cfg.joint_recheck_every
     was_suspect = False  # the last frame's fit was suspect (the next one is not excused)
+    good = None          # (frame, state) of the last fit that was not suspect
     twin = None          # the 180-degree roll twin followed beside a fresh re-initialisation
     pending = []         # rows held back until that is decided
     it = iter(frames)
@@ -167,11 +169,14 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg, allow, stage, jc, fine,
                     mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect,
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
-                                and not was_suspect))
+                                and not was_suspect),
+                    alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None)
                 # one suspect frame after a good one (a bad mask, most often) is reported as it is and
                 # the coarse search waits for the next; one far worse than that is no state to start from
                 suspect = _suspect(cfg, usual)
                 was_suspect = status == "tracked" and not ran and loss > suspect
+                if T is not None and status in ("tracked", "reinitialised") and not was_suspect:
+                    good = (idx, (T, q))
                 glitch = was_suspect and loss > cfg.lost_factor * suspect
                 if not glitch:
                     search = search_new
@@ -265,7 +270,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
-         suspect_ok: bool = False):
+         suspect_ok: bool = False, alt=None):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -276,7 +281,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     that does not fit at all is "lost", without the coarse search: a single bad mask (a spill, a
     bloat, a part missing) is common, and the search runs if the next frame is no better.
     ``suspect_ok``: the same for a suspect fit that is not far off (after a short mask gap, whose
-    frame has no velocity and an older start); one that does not fit runs the search."""
+    frame has no velocity and an older start); one that does not fit runs the search.
+    ``alt``: a second start (T, q) (the last good state before a suspect frame); the lower cost wins."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -288,9 +294,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     tracked = None
     search_out = None
     if prev is not None:
-        T_pred = prev[0].copy()
-        step = np.zeros(3) if vel is None else vel[0][:3, 3] - vel[1][:3, 3]
-        T_pred[:3, 3] += step    # constant-velocity prediction of the translation
+        step = np.zeros(3) if vel is None else vel[0][:3, 3] - vel[1][:3, 3]   # constant-velocity prediction
         try:
             tc = time.perf_counter()
             needs_rgb = cfg.method != "lm" or cfg.lm.uses_rgb      # LM fits silhouettes by default
@@ -298,23 +302,36 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             Ks, obs, wins = views
             add("crop", tc)
             to = time.perf_counter()
-            if mode == "exact":
-                T0, q0, search_out = _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg)
-                est = finish(T0, q0, 0)
-            else:
+
+            def fit(start, step, search):
+                """This frame's fit from the state ``start`` moved by ``step`` -> (est or None, search state)."""
+                T_pred = start[0].copy()
+                T_pred[:3, 3] += step
+                if mode == "exact":
+                    T0, q0, so = _exact_start(renderer, fine, model, Ks, obs, start, T_pred, step, search, cfg)
+                    return finish(T0, q0, 0), so
                 if cfg.method == "lm":
-                    res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(prev[1]), cfg.lm)
+                    res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(start[1]), cfg.lm)
                 else:
                     res = refine(renderer, model, Ks, obs, torch.tensor(T_pred, dtype=torch.float32)[None],
-                                 torch.tensor(prev[1], dtype=torch.float32)[None], cfg.refine)
+                                 torch.tensor(start[1], dtype=torch.float32)[None], cfg.refine)
                 if "hard_iou" in res.terms:      # LM reports it from its final render
                     iou = float(res.terms["hard_iou"][0])
                 else:
                     iou = hard_iou(renderer, res.T_camera_shaft[0].float(), res.q[0].float(), Ks[-1], obs[-1])
-                est = (res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(), float(res.loss[0]), iou,
-                       int(res.iterations[0])) if res.ok[0] else None
-                if est is not None and mode == "hybrid":
-                    est = finish(est[0], est[1], est[4])
+                e = (res.T_camera_shaft[0].double().numpy(), res.q[0].double().numpy(), float(res.loss[0]), iou,
+                     int(res.iterations[0])) if res.ok[0] else None
+                if e is not None and mode == "hybrid":
+                    e = finish(e[0], e[1], e[4])
+                return e, None
+
+            est, search_out = fit(prev, step, search)
+            if alt is not None and cfg.method == "lm":
+                # the frame before was suspect: also start from the last good state before it, which a
+                # mask that fooled that fit (a wrong jaw, most often) has not moved
+                est2, so2 = fit(alt, np.zeros(3), None)
+                if est2 is not None and (est is None or est2[2] < est[2]):
+                    est, search_out = est2, so2
             add("optimise", to)
             if est is not None and est[3] >= cfg.min_iou:
                 tracked = ("tracked", *est)
