@@ -303,12 +303,13 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             add("crop", tc)
             to = time.perf_counter()
 
-            def fit(start, step, search):
-                """This frame's fit from the state ``start`` moved by ``step`` -> (est or None, search state)."""
+            def fit(start, step, start_search):
+                """This frame's fit from the state ``start`` moved by ``step`` (``start_search``: the search
+                model's own fit there, exact mode) -> (est or None, this frame's search state)."""
                 T_pred = start[0].copy()
                 T_pred[:3, 3] += step
                 if mode == "exact":
-                    T0, q0, so = _exact_start(renderer, fine, model, Ks, obs, start, T_pred, step, search, cfg)
+                    T0, q0, so = _exact_start(renderer, fine, model, Ks, obs, start, T_pred, step, start_search, cfg)
                     return finish(T0, q0, 0), so
                 if cfg.method == "lm":
                     res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(start[1]), cfg.lm)
@@ -329,7 +330,10 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             if alt is not None and cfg.method == "lm":
                 # the frame before was suspect: also start from the last good state before it, which a
                 # mask that fooled that fit (a wrong jaw, most often) has not moved
-                est2, so2 = fit(alt, np.zeros(3), None)
+                try:
+                    est2, so2 = fit(alt, np.zeros(3), None)
+                except (RefineError, ValueError):         # the main fit stands
+                    est2 = None
                 if est2 is not None and (est is None or est2[2] < est[2]):
                     est, search_out = est2, so2
             add("optimise", to)
