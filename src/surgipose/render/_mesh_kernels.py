@@ -320,7 +320,8 @@ def contour_term(n, pix, Js, geo, D, valid, w, want_j, JtJ, Jtr):
 @nb.njit(cache=True)
 def gauss_newton(n, pix, Js, cov, mask, valid, w, want_j, Jpix, seen, JtJ, Jtr):
     """Per-pixel coverage Jacobians from the samples, then the normal equations of
-    r = w * valid * (cov - mask).  Returns the cost sum r^2."""
+    r = w * valid * (cov - mask).  Returns the cost sum r^2.  ``Jpix`` (H*W, 9) and ``seen`` (H*W,)
+    are scratch: zero on entry, and left zero (only the sampled pixels are touched and reset)."""
     H, W = cov.shape
     cost = 0.0
     for y in range(H):
@@ -345,6 +346,11 @@ def gauss_newton(n, pix, Js, cov, mask, valid, w, want_j, Jpix, seen, JtJ, Jtr):
             Jtr[c] += ww * r * Jpix[p, c]
             for d in range(9):
                 JtJ[c, d] += ww * Jpix[p, c] * Jpix[p, d]
+    for k in range(n):
+        p = pix[k]
+        seen[p] = 0
+        for c in range(9):
+            Jpix[p, c] = 0.0
     return cost
 
 

@@ -168,6 +168,7 @@ class MeshRenderer:
         self.S = int(supersample)
         self.backend = "mesh"
         self._memo = None
+        self._gn_scratch = {}     # (H, W) -> Gauss-Newton scratch buffers, kept zero between calls
         if meshes is None:
             self._cull_open_links()
 
@@ -302,8 +303,10 @@ class MeshRenderer:
             n, pix, Js, geo = self._samples(uvz, X, tw, vis, buf, H, W, K)
         else:
             n, pix, Js, geo = 0, np.zeros(1, np.int64), np.zeros((1, 9)), np.zeros((1, 5))
-        cost = mk.gauss_newton(n, pix, Js, cov, mask, valid, float(w_sil), bool(want_j), np.zeros((H * W, 9)),
-                               np.zeros(H * W, np.uint8), JtJ, Jtr)
+        scratch = self._gn_scratch.get((H, W))     # zero between calls (the kernel resets what it touches)
+        if scratch is None:
+            scratch = self._gn_scratch[(H, W)] = (np.zeros((H * W, 9)), np.zeros(H * W, np.uint8))
+        cost = mk.gauss_newton(n, pix, Js, cov, mask, valid, float(w_sil), bool(want_j), *scratch, JtJ, Jtr)
         if w_contour > 0:
             cc = mk.contour_term(n, pix, Js, geo, signed_distance(mask), valid, float(w_contour * w_sil),
                                  bool(want_j), JtJ, Jtr)
