@@ -253,7 +253,8 @@ def test_dvrk_lnd_mesh_matches_mujoco():
 
 
 def test_cached_kinematics_of_the_last_state_never_leak_into_another(tool, mesh):
-    """Two crops of one state reuse its FK; a different pose or joints must not."""
+    """Two crops of one state reuse its FK; a different pose or joints must not; the Gauss-Newton
+    scratch kept per crop size is left zero (each call equals a fresh renderer's)."""
     views = random_views(tool, 3, 64, seed=11)
     args = lambda m: (m, None, np.ones(m.shape), 0.1, 0.0, True)
     target = np.zeros((64, 64))
@@ -265,6 +266,7 @@ def test_cached_kinematics_of_the_last_state_never_leak_into_another(tool, mesh)
         b = fresh(T, q, K)
         np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(a[3], b[3])
+        assert np.abs(a[0]).max() > 0 and all(not x.any() for x in mesh._gn_scratch[(64, 64)])
 
 
 def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh):
