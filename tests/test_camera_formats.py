@@ -206,3 +206,19 @@ def test_track_cli_camera_without_K(tmp_path, capsys):
     rc = main(["track", str(tmp_path / "v.mp4"), "--camera", str(p), "--masks", str(tmp_path), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err == f"surgipose track: error: {p}: camera file has no intrinsics (camera_matrix / K missing)"
+
+
+def test_distort_pixels_matches_opencv_and_inverts_undistortion():
+    import cv2
+
+    K = np.array([[450.0, 0, 160.0], [0, 455.0, 118.0], [0, 0, 1]])
+    d = np.array([-0.3, 0.08, 0.001, -0.002, 0.0])
+    cam = Camera(K, 320, 240, d)
+    uv = np.array([[10.0, 12.0], [160.0, 118.0], [300.5, 200.25], [40.0, 230.0]])
+    got = cam.distort_pixels(uv)
+    rays = np.linalg.solve(K, np.vstack([uv.T, np.ones(len(uv))])).T
+    ref = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, d)[0][:, 0]
+    np.testing.assert_allclose(got, ref, atol=1e-9)
+    back = cv2.undistortPoints(got.reshape(-1, 1, 2), K, d, P=K)[:, 0]
+    np.testing.assert_allclose(back, uv, atol=1e-3)
+    np.testing.assert_array_equal(Camera(K, 320, 240).distort_pixels(uv), uv)     # no distortion: unchanged

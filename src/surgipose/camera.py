@@ -69,6 +69,13 @@ class Camera:
         uv[z <= 0] = np.nan
         return uv
 
+    def distort_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of the undistorted image (same K) -> where they lie in this camera's raw image."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        if not self.has_distortion:
+            return uv.copy()
+        return self.project(np.linalg.solve(self.K, np.vstack([uv.T, np.ones(len(uv))])).T)
+
     def undistorted(self) -> "Camera":
         return Camera(self.K.copy(), self.width, self.height, np.zeros(5), self.name)
 

@@ -15,12 +15,6 @@ from .table import KinematicsTable
 STATUS_BGR = {"tracked": (0, 220, 0), "reinitialised": (0, 200, 255), "lost": (0, 0, 255), "no_mask": (160, 160, 160)}
 
 
-def _distort_pixels(camera: Camera, uv: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) of the undistorted image -> where they lie in the camera's raw (distorted) image."""
-    x = np.linalg.solve(camera.K, np.vstack([uv.T.astype(float), np.ones(len(uv))]))
-    return camera.project(x.T)
-
-
 def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera, out_path, progress=None) -> Path:
     """Re-decode ``video`` and draw each frame's estimate; written to a temp file, then renamed.
     ``camera`` is the video's own (with its distortion): the estimate lives in undistorted geometry
@@ -66,7 +60,7 @@ def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera
                                                  cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
                         if camera.has_distortion:
                             cs = [np.round(d).astype(np.int32)[:, None, :]
-                                  for d in (_distort_pixels(camera, c[:, 0, :]) for c in cs) if np.isfinite(d).all()]
+                                  for d in (camera.distort_pixels(c[:, 0, :]) for c in cs) if np.isfinite(d).all()]
                         cv2.drawContours(img, cs, -1, col, 2)
                     Tt = table.T_camera_tooltip[i]
                     axes = Tt[:3, 3] + 0.006 * Tt[:3, :3].T       # 6 mm x (red), y (green), z (blue) axes

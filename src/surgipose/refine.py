@@ -300,20 +300,16 @@ def _residuals(out, obs: Observation, cfg: LMConfig) -> torch.Tensor:
 
 
 def _terms_np(alphas, prep) -> dict:
-    """:func:`loss_terms` (silhouette, mask_mse; averaged over the crops) and the last crop's hard IoU
-    from numpy renders ``alphas`` and the analytic path's prepared views (mask, validity: float64)."""
+    """:func:`loss_terms`' silhouette terms (silhouette, mask_mse; averaged over the crops) in numpy,
+    from renders ``alphas`` and the analytic path's prepared views (mask, validity: float64)."""
     sil = mse = 0.0
     for a, (_, m, _, v, _, _) in zip(alphas, prep):
         am = a * m
         sil += 1.0 - float((am * v).sum()) / max(float(((a + m - am) * v).sum()), 1e-6)
         mse += float(((a - m) ** 2 * v).sum()) / max(float(v.sum()), 1.0)
-    a, m, v = alphas[-1] > 0.5, prep[-1][1] > 0.5, prep[-1][3] > 0.5
-    a, m = a & v, m & v
-    u = int((a | m).sum())
     nv = len(alphas)
-    f64 = torch.float64
-    return {"silhouette": torch.tensor([sil / nv], dtype=f64), "mask_mse": torch.tensor([mse / nv], dtype=f64),
-            "hard_iou": torch.tensor([int((a & m).sum()) / u if u > 0 else 0.0])}
+    return {"silhouette": torch.tensor([sil / nv], dtype=torch.float64),
+            "mask_mse": torch.tensor([mse / nv], dtype=torch.float64)}
 
 
 def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tensor, q0: torch.Tensor,
@@ -442,7 +438,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
             for al, (_, o) in zip(alphas, views):
                 for k, v in loss_terms(RenderOutput(al[None], None, None, None), o, LossWeights(rgb=0.0)).items():
                     terms[k] = terms.get(k, 0.0) + v / nv
-            terms["hard_iou"] = torch.tensor([hard_iou_of(alphas[-1], views[-1][1])])
+        terms["hard_iou"] = torch.tensor([hard_iou_of(alphas[-1], views[-1][1])])
     Tc, qc = torch.as_tensor(Tc), torch.as_tensor(qc)
     ok = np.array([math.isfinite(cost) and bool(torch.isfinite(Tc).all()) and float(Tc[2, 3]) > 0])
     # loss: the image residual cost alone (no prior, no contour term), comparable across calls
