@@ -303,6 +303,33 @@ def test_lm_joint_prior_holds_joints(tool):
     assert np.abs(held.q[0].numpy() - q0).max() < 0.01
 
 
+def test_lm_rotation_prior_holds_the_rotation(tool):
+    """LMConfig.w_prior_rot pulls the shaft rotation toward the start's: none lets the image turn a
+    start 0.06 rad off back to the truth, a huge weight keeps it, a middling one lands in between and
+    pays for it in image cost; the reported loss is the image cost alone (the prior is not in it)."""
+    from surgipose.crop import make_views
+    from surgipose.geometry import rotation_angle, rotvec_to_matrix
+    from surgipose.refine import LMConfig, refine_lm
+
+    cam, Tgt, qgt = _scene(tool)
+    mask = mesh_mask(tool, Tgt, qgt, cam.K, cam.height, cam.width, max_faces=None)
+    Ks, obs, _ = make_views(cam, mask, None, 128, 96)
+    T0 = Tgt.copy()
+    T0[:3, :3] = rotvec_to_matrix(np.array([0.03, -0.04, 0.03])) @ Tgt[:3, :3]
+    r = tool_renderer(tool)
+    out = {w: refine_lm(r, tool, Ks, obs, torch.tensor(T0), torch.tensor(qgt), LMConfig(max_iters=10, w_prior_rot=w))
+           for w in (0.0, 0.03, 1e3)}
+    to_gt = {w: float(rotation_angle(o.T_camera_shaft[0].numpy()[:3, :3], Tgt[:3, :3])) for w, o in out.items()}
+    to_start = {w: float(rotation_angle(o.T_camera_shaft[0].numpy()[:3, :3], T0[:3, :3])) for w, o in out.items()}
+    assert to_gt[0.0] < 0.01 and to_start[1e3] < 0.003
+    assert to_start[0.0] > to_start[0.03] + 0.01 and to_start[0.03] > to_start[1e3] + 0.01
+    loss = {w: float(o.loss[0]) for w, o in out.items()}
+    assert loss[0.0] < loss[0.03] < loss[1e3]
+    held = out[0.03]
+    img = refine_lm(r, tool, Ks, obs, held.T_camera_shaft[0], held.q[0], LMConfig(max_iters=0))
+    assert float(held.loss[0]) == pytest.approx(float(img.loss[0]), rel=1e-9)
+
+
 def test_lm_holds_the_jaws_at_contact(tool):
     """LMConfig.jaw_min (default 0: the jaws touch): a silhouette of jaws squeezed past contact
     (interpenetrating, jaw -0.25 rad) pulls a fit without the floor below 0, never one with it (single

@@ -219,6 +219,52 @@ def test_the_frame_after_a_suspect_one_also_starts_from_the_good_state_before_it
     assert list(est.extras["status"]) == ["tracked"] * 8
 
 
+def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisation(tmp_path, builtin_tool, video,
+                                                                                monkeypatch):
+    """Each frame's LMs hold the rotation with TrackConfig.rot_prior x the median cost of the recent
+    tracked frames (over the frames since the start state: halved after a one-frame mask gap), and
+    not at all for rot_prior_after frames after a re-initialisation; _held leaves the config alone."""
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    ms = MaskSource(paths["masks"])
+    now, w = [], {}
+
+    def mask(i):
+        now.append(i)
+        return None if i == 7 else ms[i]
+
+    refine_lm = trk.refine_lm
+
+    def lm(renderer, model, Ks, obs, T, q, cfg):
+        w.setdefault(now[-1], set()).add(cfg.w_prior_rot)
+        return refine_lm(renderer, model, Ks, obs, T, q, cfg)
+
+    monkeypatch.setattr(trk, "refine_lm", lm)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, rot_prior=20.0, rot_prior_after=3)
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 10), mask, tmp_path / "k.csv", cfg)
+    est = read_csv(tmp_path / "k.csv")
+    st, loss = list(est.extras["status"]), np.asarray(est.extras["loss"], float)
+    assert st[:8] == ["reinitialised"] + ["tracked"] * 6 + ["no_mask"] and st[8] in ("tracked", "reinitialised")
+    assert all(w[i] == {0.0} for i in (1, 2, 3))
+    if st[8] == "reinitialised":          # (this clean video's frame after the gap is: the wait starts over)
+        assert w[9] == {0.0}
+    for i, gap in ((4, 1), (5, 1), (6, 1), (8, 2)) + (((9, 1),) if st[8] == "tracked" else ()):
+        tracked = [k for k in range(1, i) if st[k] == "tracked"][-15:]
+        assert len(w[i]) == 1 and w[i].pop() == pytest.approx(20.0 * float(np.median(loss[tracked])) / gap, rel=1e-9), i
+    base = trk.TrackConfig()
+    assert trk._held(base, 0.0) is base and trk._held(trk.TrackConfig(rot_prior=0.0), 1e-3).lm.w_prior_rot == 0.0
+    held = trk._held(base, 1e-3)
+    assert all(getattr(held, k).w_prior_rot == pytest.approx(base.rot_prior * 1e-3) for k in ("lm", "fine_lm", "exact_lm"))
+    assert base.lm.w_prior_rot == 0.0 and held.lm.w_prior_q == base.lm.w_prior_q
+
+
 def test_frames_without_rgb_when_nothing_reads_colour(video):
     from dataclasses import replace
 

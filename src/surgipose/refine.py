@@ -238,6 +238,8 @@ class LMConfig:
     tol: float = 1e-7                 # stop when the relative cost decrease is below tol
     jacobian: str = "analytic"        # "analytic" (renderers with a Gauss-Newton kernel) or "fd"
     w_prior_q: float = 0.0            # weight of |q - q_ref|^2 (rad^2): holds joints the image cannot see
+    w_prior_rot: float = 0.0          # weight of |log(R R_ref^T)|^2 (rad^2): holds the shaft rotation near its start
+                                      # where the image is ambiguous (both priors: refine_lm; the batched LM fits the image alone)
     # the jaws touch at jaw = 0 (both tool models' closed pose); a silhouette cannot show them closing
     # further (the render would interpenetrate, so an eroded mask is "explained" by squeezing the jaws:
     # -4 deg on average over closed-jaw frames of noisy masks), so the fit holds jaw >= jaw_min
@@ -315,7 +317,8 @@ def _terms_np(alphas, prep) -> dict:
 def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tensor, q0: torch.Tensor,
               cfg: LMConfig | None = None) -> RefineResult:
     """Refine ONE hypothesis (T0 (4,4) or (1,4,4), q0 (3,)) with Levenberg-Marquardt.  With
-    ``cfg.w_prior_q > 0`` the joints are pulled toward their starting value q0 (projected)."""
+    ``cfg.w_prior_q > 0`` the joints are pulled toward their starting value q0 (projected), with
+    ``cfg.w_prior_rot > 0`` the rotation toward T0's; the reported loss is the image cost alone."""
     cfg = cfg or LMConfig()
     dtype = torch.float64
     T0 = torch.as_tensor(T0, dtype=dtype).reshape(4, 4)
@@ -381,19 +384,25 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
             Tn, qn = _apply(T, q, torch.from_numpy(dx)[None])
             return Tn[0], lim.project(qn)[0]
 
-    if cfg.w_prior_q > 0:            # joint prior: r_p = sqrt(w) (q - q0), J_p = sqrt(w) on the joint columns
-        qr = q0.numpy().copy()
-        lm_eval_img, w_p = lm_eval, cfg.w_prior_q
+    if cfg.w_prior_q > 0 or cfg.w_prior_rot > 0:
+        # priors toward the start: joints r_q = sqrt(w_q) (q - q0), J = sqrt(w_q) on the joint columns;
+        # rotation r_R = sqrt(w_R) vee(R R0^T) (the rotation vector, to first order), J = sqrt(w_R) on omega
+        qr, Rr = q0.numpy().copy(), T0.numpy()[:3, :3].copy()
+        lm_eval_img, w_p, w_r = lm_eval, cfg.w_prior_q, cfg.w_prior_rot
 
         def lm_eval(T, q, want_j):
             ne, cost, alphas = lm_eval_img(T, q, want_j)
             d = np.asarray(q) - qr
+            M = np.asarray(T)[:3, :3] @ Rr.T
+            w = 0.5 * np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
             if ne is not None:
                 JtJ, g = ne[0].copy(), ne[1].copy()
                 JtJ[6:, 6:] += w_p * np.eye(3)
                 g[6:] += w_p * d
+                JtJ[:3, :3] += w_r * np.eye(3)
+                g[:3] += w_r * w
                 ne = (JtJ, g)
-            return ne, cost + w_p * float(d @ d), alphas
+            return ne, cost + w_p * float(d @ d) + w_r * float(w @ w), alphas
 
     lam = cfg.lam0
     hist, reason, it = [], "max_iters", 0

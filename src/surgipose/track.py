@@ -57,6 +57,13 @@ class TrackConfig:
                                        # (this many LM iterations), the twin still fits it better (0: no check)
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
+    rot_prior: float = 20.0            # the per-frame LMs hold the shaft rotation near its start, weighted by this x
+                                       # the recent tracked frames' median cost per rad^2 (over the frames since
+                                       # that start): a noisy mask's fit wanders along what its silhouette barely
+                                       # shows (inclination against wrist pitch, roll against yaw), an exact one's
+                                       # costs ~1e-5 and is barely held (0: off) ...
+    rot_prior_after: int = 10          # ... from this many frames after a re-initialisation on (a fresh start may sit
+                                       # on a near tie of the silhouette, which the next frames' motion breaks)
     second_start: bool = True          # a frame right after a suspect one also starts from the good state before it
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
                                        # mask, and a good frame before them, waits for the next frame before the
@@ -129,7 +136,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     prev_ok = None       # frame index of ``prev``
     search = None        # "exact" mode: the search model's own state at prev_ok
     recent = []          # costs of the last tracked frames (what this video's fits usually cost)
-    last_coarse = last_joint = -10**9
+    last_coarse = last_joint = last_init = -10**9
     recheck_gap = cfg.recheck_every
     joint_gap = cfg.joint_recheck_every
     was_suspect = False  # the last frame's fit was suspect (the next one is not excused)
@@ -165,8 +172,10 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 kept0 = stage.get("n_joint_kept", 0)
                 consecutive = prev is not None and prev_ok == idx - 1
                 usual = max(float(np.median(recent)), cfg.recent_floor) if recent else None
+                cfg_f = _held(cfg, float(np.median(recent)) / max(idx - prev_ok, 1)
+                              if recent and prev_ok is not None and idx - last_init > cfg.rot_prior_after else 0.0)
                 status, T, q, loss, iou, nit, ran, search_new = _one(
-                    renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg, allow, stage, jc, fine,
+                    renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg_f, allow, stage, jc, fine,
                     mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect,
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
@@ -186,6 +195,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     last_joint = idx
                     joint_gap = (cfg.joint_recheck_every if ran or stage.get("n_joint_kept", 0) > kept0
                                  else min(2 * joint_gap, max(cfg.joint_recheck_max, cfg.joint_recheck_every)))
+                if status == "reinitialised":
+                    last_init = idx
                 if ran:
                     last_coarse = idx
                     recheck_gap = (min(2 * recheck_gap, cfg.recheck_max) if status == "tracked"
@@ -201,7 +212,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     # the twin follows its own track through the same frame (no coarse fallback; also
                     # where the coarse estimator was tried and the track stood)
                     tw = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, twin["prev"],
-                              twin["vel"] if not twin["gap"] else None, cfg, False, stage, False, fine, mode,
+                              twin["vel"] if not twin["gap"] else None, cfg_f, False, stage, False, fine, mode,
                               twin["search"] if not twin["gap"] else None, None, no_coarse=True)
                     twin["gap"] = False
                     if tw[0] != "tracked":
@@ -403,6 +414,15 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
 
 
+def _held(cfg: TrackConfig, cost: float) -> TrackConfig:
+    """``cfg`` with its per-frame LMs' rotation prior set for a frame whose recent fits cost ``cost``
+    (``cfg.rot_prior`` x cost per rad^2; unchanged when that is 0)."""
+    w = cfg.rot_prior * cost
+    if not w > 0:
+        return cfg
+    return replace(cfg, **{k: replace(getattr(cfg, k), w_prior_rot=w) for k in ("lm", "fine_lm", "exact_lm")})
+
+
 def _suspect(cfg: TrackConfig, usual_cost: float | None) -> float:
     """The cost above which a tracked fit is suspect: ``suspect_factor`` x what this video's frames
     usually cost (``usual_cost``, at least ``recent_floor``), or ``max_cost`` before any is known."""
@@ -430,7 +450,7 @@ def _twin_vetoed(renderer, fine, model, camera, mask, main, twin, cfg: TrackConf
         return False
     t0 = time.perf_counter()
     views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size)
-    lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4)
+    lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4, w_prior_rot=0.0)
     costs = []
     for T, q in (main, twin):
         try:
