@@ -223,7 +223,8 @@ def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisatio
                                                                                 monkeypatch):
     """Each frame's LMs hold the rotation with TrackConfig.rot_prior x the median cost of the recent
     tracked frames (over the frames since the start state: halved after a one-frame mask gap), and
-    not at all for rot_prior_after frames after a re-initialisation; _held leaves the config alone."""
+    not at all for rot_prior_after frames after a re-initialisation; the joints' prior is at least
+    q_prior x that cost; _held leaves the config alone."""
     import surgipose.track as trk
     from surgipose.masks import MaskSource
     from surgipose.render.fit import get_primitives
@@ -242,7 +243,7 @@ def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisatio
     refine_lm = trk.refine_lm
 
     def lm(renderer, model, Ks, obs, T, q, cfg):
-        w.setdefault(now[-1], set()).add(cfg.w_prior_rot)
+        w.setdefault(now[-1], set()).add((cfg.w_prior_rot, cfg.w_prior_q))
         return refine_lm(renderer, model, Ks, obs, T, q, cfg)
 
     monkeypatch.setattr(trk, "refine_lm", lm)
@@ -252,17 +253,22 @@ def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisatio
     est = read_csv(tmp_path / "k.csv")
     st, loss = list(est.extras["status"]), np.asarray(est.extras["loss"], float)
     assert st[:8] == ["reinitialised"] + ["tracked"] * 6 + ["no_mask"] and st[8] in ("tracked", "reinitialised")
-    assert all(w[i] == {0.0} for i in (1, 2, 3))
+    q0 = cfg.lm.w_prior_q
+    assert all(w[i] == {(0.0, q0)} for i in (1, 2, 3))
     if st[8] == "reinitialised":          # (this clean video's frame after the gap is: the wait starts over)
-        assert w[9] == {0.0}
+        assert w[9] == {(0.0, q0)}
     for i, gap in ((4, 1), (5, 1), (6, 1), (8, 2)) + (((9, 1),) if st[8] == "tracked" else ()):
         tracked = [k for k in range(1, i) if st[k] == "tracked"][-15:]
-        assert len(w[i]) == 1 and w[i].pop() == pytest.approx(20.0 * float(np.median(loss[tracked])) / gap, rel=1e-9), i
+        c = float(np.median(loss[tracked])) / gap
+        assert len(w[i]) == 1 and w[i].pop() == pytest.approx((20.0 * c, max(q0, cfg.q_prior * c)), rel=1e-9), i
     base = trk.TrackConfig()
-    assert trk._held(base, 0.0) is base and trk._held(trk.TrackConfig(rot_prior=0.0), 1e-3).lm.w_prior_rot == 0.0
-    held = trk._held(base, 1e-3)
-    assert all(getattr(held, k).w_prior_rot == pytest.approx(base.rot_prior * 1e-3) for k in ("lm", "fine_lm", "exact_lm"))
-    assert base.lm.w_prior_rot == 0.0 and held.lm.w_prior_q == base.lm.w_prior_q
+    assert trk._held(base, 0.0) is base and trk._held(trk.TrackConfig(rot_prior=0.0, q_prior=0.0), 1e-3).lm.w_prior_rot == 0.0
+    held, low = trk._held(base, 1e-3), trk._held(base, 1e-5)
+    for k in ("lm", "fine_lm", "exact_lm"):
+        assert getattr(held, k).w_prior_rot == pytest.approx(base.rot_prior * 1e-3)
+        assert getattr(held, k).w_prior_q == pytest.approx(max(base.q_prior * 1e-3, getattr(base, k).w_prior_q))
+        assert getattr(low, k).w_prior_q == getattr(base, k).w_prior_q      # never below the config's own
+    assert base.lm.w_prior_rot == 0.0 and base.q_prior * 1e-3 > base.lm.w_prior_q
 
 
 def test_frames_without_rgb_when_nothing_reads_colour(video):

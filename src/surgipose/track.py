@@ -62,6 +62,7 @@ class TrackConfig:
                                        # that start): a noisy mask's fit wanders along what its silhouette barely
                                        # shows (inclination against wrist pitch, roll against yaw), an exact one's
                                        # costs ~1e-5 and is barely held (0: off) ...
+    q_prior: float = 20.0              # ... and the joints' prior (the LMs' w_prior_q) at least this x that cost
     rot_prior_after: int = 10          # ... from this many frames after a re-initialisation on (a fresh start may sit
                                        # on a near tie of the silhouette, which the next frames' motion breaks)
     second_start: bool = True          # a frame right after a suspect one also starts from the good state before it
@@ -415,12 +416,15 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
 
 
 def _held(cfg: TrackConfig, cost: float) -> TrackConfig:
-    """``cfg`` with its per-frame LMs' rotation prior set for a frame whose recent fits cost ``cost``
-    (``cfg.rot_prior`` x cost per rad^2; unchanged when that is 0)."""
+    """``cfg`` with its per-frame LMs' priors set for a frame whose recent fits cost ``cost``: the
+    rotation's ``cfg.rot_prior`` x cost per rad^2, the joints' at least ``cfg.q_prior`` x cost
+    (unchanged when both are 0)."""
     w = cfg.rot_prior * cost
-    if not w > 0:
+    if not (w > 0 or cfg.q_prior * cost > 0):
         return cfg
-    return replace(cfg, **{k: replace(getattr(cfg, k), w_prior_rot=w) for k in ("lm", "fine_lm", "exact_lm")})
+    wq = cfg.q_prior * cost
+    return replace(cfg, **{k: replace(getattr(cfg, k), w_prior_rot=w, w_prior_q=max(getattr(cfg, k).w_prior_q, wq))
+                           for k in ("lm", "fine_lm", "exact_lm")})
 
 
 def _suspect(cfg: TrackConfig, usual_cost: float | None) -> float:
