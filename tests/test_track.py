@@ -271,6 +271,42 @@ def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisatio
     assert base.lm.w_prior_rot == 0.0 and base.q_prior * 1e-3 > base.lm.w_prior_q
 
 
+@pytest.mark.parametrize("backfill", [10, 0])
+def test_frames_after_a_reinitialisation_are_fitted_again_backward(tmp_path, builtin_tool, video, monkeypatch,
+                                                                  backfill):
+    """A re-initialisation 2 mm off (what a near tie of the silhouette leaves) is tracked back onto the
+    tool within a few frames; TrackConfig.backfill then fits the frames since it again backward from
+    the settled track and replaces the rows that fit better, the re-initialisation's own included (its
+    status kept); every row is written once, in order. Off (0): the rows stay as tracked."""
+    import surgipose.track as trk
+    from surgipose.coarse import CoarseResult
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    off = gt.T_camera_shaft[0].copy()
+    off[:3, 3] += [0.002, 0.0, 0.0]
+    monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: CoarseResult(off, gt.q[0].copy(), 2e-3, 0.9, 1, 0.0, None))
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, backfill=backfill, max_cost=1e9, suspect_factor=1e9)
+    s = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 14), lambda i: ms[i], tmp_path / "k.csv", cfg)
+    est = read_csv(tmp_path / "k.csv")
+    assert list(est.frame) == list(range(14))
+    st = list(est.extras["status"])
+    assert st == ["reinitialised"] + ["tracked"] * 13
+    err = np.linalg.norm(est.T_camera_tooltip[:, :3, 3] - gt.T_camera_tooltip[:14, :3, 3], axis=1) * 1e3
+    assert err[5:].max() < 0.6                        # the forward track has settled (within this clip's spread)
+    if backfill:
+        assert s["backfilled_rows"] >= 1 and err[:4].max() < 1.0      # the re-initialisation's row too
+        assert float(est.extras["loss"][0]) < 1e-3
+    else:
+        assert s["backfilled_rows"] == 0 and err[0] > 1.5
+
+
 def test_frames_without_rgb_when_nothing_reads_colour(video):
     from dataclasses import replace
 

@@ -65,6 +65,12 @@ class TrackConfig:
     q_prior: float = 20.0              # ... and the joints' prior (the LMs' w_prior_q) at least this x that cost
     rot_prior_after: int = 10          # ... from this many frames after a re-initialisation on (a fresh start may sit
                                        # on a near tie of the silhouette, which the next frames' motion breaks)
+    backfill: int = 10                 # once this many frames after a re-initialisation have tracked, those frames are
+                                       # fitted again backward from the last (each from the one after it, with its
+                                       # velocity), and a row is replaced where that fit costs at most backfill_tie x its
+                                       # own: a fresh start may sit on a near tie of the silhouette (shaft inclination
+                                       # against wrist pitch) that the later motion broke (0: off)
+    backfill_tie: float = 1.1
     second_start: bool = True          # a frame right after a suspect one also starts from the good state before it
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
                                        # mask, and a good frame before them, waits for the next frame before the
@@ -144,6 +150,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     good = None          # (frame, state) of the last fit that was not suspect
     twin = None          # the 180-degree roll twin followed beside a fresh re-initialisation
     pending = []         # rows held back until that is decided
+    back = None          # frames since a fresh re-initialisation, fitted again backward (TrackConfig.backfill)
     it = iter(frames)
     try:
         while True:
@@ -226,6 +233,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                         twin["rows"].append((len(pending), tw))
                 elif twin is not None and status != "no_mask":
                     twin = None                  # lost, or re-initialised again: it starts over
+                if back is not None:
+                    if status == "tracked" and not glitch:
+                        back.append((len(pending), idx, m))
+                    elif status != "tracked":
+                        back = None              # lost, or re-initialised again: it starts over
+                if status == "reinitialised" and cfg.backfill > 0 and cfg.method == "lm" and T is not None:
+                    back = [(len(pending), idx, m)]
                 if status == "reinitialised" and cfg.twin_frames > 0 and T is not None:
                     twin = _start_twin(renderer, model, camera, m, T, q, cfg, fine, mode)
                     if twin is not None:
@@ -254,7 +268,11 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                         r.update(loss=tw[3], iou=tw[4])
                     prev, vel, search = twin["prev"], twin["vel"], twin["search"]
                 twin = None
-            if twin is None:
+            if twin is None and back is not None and len(back) > cfg.backfill:
+                _backfill(renderer, model, camera, back, pending, prev, vel, cfg, stage, fine, mode,
+                          _held(cfg, float(np.median(recent))) if recent else cfg)
+                back = None
+            if twin is None and back is None:
                 tw = time.perf_counter()
                 for r in pending:
                     writer.write_row(r)
@@ -266,15 +284,17 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             if progress is not None:
                 progress.update(1)
     finally:
-        for r in pending:                # undecided twin: the track's own rows
+        for r in pending:                # undecided twin or backfill: the track's own rows
             writer.write_row(r)
         writer.close()
     n = int(sum(stats.values()))
     checks = {"run": int(stage.pop("n_joint_checks", 0)), "kept": int(stage.pop("n_joint_kept", 0))}
+    backfilled = int(stage.pop("n_backfilled", 0))
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
             "joint_checks": checks,        # wrist / jaw re-checks run, and how many replaced the track
+            "backfilled_rows": backfilled,  # rows after re-initialisations replaced by the backward fit
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
 
@@ -413,6 +433,27 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
         except (RefineError, ValueError):
             pass
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
+
+
+def _backfill(renderer, model, camera, back, pending, last, vel, cfg: TrackConfig, stage, fine, mode, cfg_f):
+    """Fit the frames ``back`` [(row index in ``pending``, frame, mask), ...] (a re-initialisation and
+    the frames tracked after it; the last is this frame, whose state is ``last``) again in reverse, each
+    from the state fitted after it, and replace the pose of each held row where that fit costs at most
+    ``cfg.backfill_tie`` x the row's own.  Stops where the backward track does not track."""
+    state, nxt = last, back[-1][1]
+    bvel = (vel[1], vel[0]) if vel is not None else None     # the forward step, reversed
+    for k, idx, m in reversed(back[:-1]):
+        res = _one(renderer, model, camera, m, None, state, bvel if idx == nxt - 1 else None, cfg_f, False, stage,
+                   False, fine, mode, None, None, no_coarse=True)
+        if res[0] != "tracked":
+            break
+        r = pending[k]
+        if res[3] <= cfg.backfill_tie * float(r["loss"]):
+            r.update(KinematicsTable.from_states(model, [r["frame"]], [r["time_s"]], res[1][None], res[2][None]).row(0))
+            r.update(loss=res[3], iou=res[4])
+            stage["n_backfilled"] = stage.get("n_backfilled", 0) + 1
+        bvel = (res[1], state[0]) if idx == nxt - 1 else None
+        state, nxt = (res[1], res[2]), idx
 
 
 def _held(cfg: TrackConfig, cost: float) -> TrackConfig:
