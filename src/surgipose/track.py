@@ -268,7 +268,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                         r.update(loss=tw[3], iou=tw[4])
                     prev, vel, search = twin["prev"], twin["vel"], twin["search"]
                 twin = None
-            if twin is None and back is not None and len(back) > cfg.backfill:
+            if twin is None and back is not None and len(back) > cfg.backfill and back[-1][1] == prev_ok:
                 _backfill(renderer, model, camera, back, pending, prev, vel, cfg, stage, fine, mode,
                           _held(cfg, float(np.median(recent))) if recent else cfg)
                 back = None
