@@ -76,6 +76,59 @@ def test_line_hypotheses_lie_on_the_shaft_line_and_cover_the_truth(setup):
     assert sum(x < 10 for x in near) >= 5, near
 
 
+def test_turned_line_hypotheses_lie_on_the_turned_line(setup):
+    """The coarse retry's hypotheses (``turn_deg``): every shaft axis in the plane back-projected from
+    the mask's shaft line turned by that angle about its point, none in the untouched line's."""
+    from surgipose.coarse import CoarseConfig, line_hypotheses, mask_geometry
+
+    model, _, cam = setup
+    _, _, fr = _frames(model, cam, 1, seed=3)[0]
+    _, ax, _, c = mask_geometry(fr.mask)
+    Kinv = np.linalg.inv(cam.K)
+
+    def normal(a):
+        n = np.cross(Kinv @ np.r_[c, 1.0], Kinv @ np.r_[c + 50 * a, 1.0])
+        return n / np.linalg.norm(n)
+
+    t = math.radians(30.0)
+    turned = np.array([math.cos(t) * ax[0] - math.sin(t) * ax[1], math.sin(t) * ax[0] + math.cos(t) * ax[1]])
+    Ts, _ = line_hypotheses(model, cam, fr.mask, CoarseConfig(), turn_deg=30.0)
+    assert len(Ts) > 1000
+    assert np.abs(Ts[:, :3, 2] @ normal(turned)).max() < 1e-9 and np.abs(Ts[:, :3, 3] @ normal(turned)).max() < 1e-9
+    assert np.abs(Ts[:, :3, 2] @ normal(ax)).max() > 0.1
+
+
+def test_coarse_retries_a_poor_winner_with_turned_lines(setup, monkeypatch):
+    """A winner costing more than retry_cost is searched again with the line turned by each of
+    retry_turns_deg in order, until one costs under good_cost; the lowest cost wins, the hypotheses
+    are counted over all searches. A good first winner, the paper mode or no turns: one search."""
+    import surgipose.coarse as co
+
+    model, r, cam = setup
+    mask = np.zeros((cam.height, cam.width), bool)
+    mask[200:260, 300:400] = True
+    calls = []
+
+    def once(renderer, model_, camera, m, image, cfg, fine, turn):
+        calls.append(turn)
+        loss = {0.0: first, 30.0: 0.009, -30.0: 0.002, 90.0: 0.001}[turn]
+        return co.CoarseResult(np.eye(4) * (1 + turn), np.zeros(3), loss, 0.9, 100, 0.0, None)
+
+    monkeypatch.setattr(co, "_coarse_once", once)
+    for first, cfg, want, win in [
+            (0.02, co.CoarseConfig(), [0.0, 30.0, -30.0], -30.0),             # stops at the first good one
+            (0.007, co.CoarseConfig(), [0.0, 30.0, -30.0], -30.0),
+            (0.008, co.CoarseConfig(retry_turns_deg=(30.0,)), [0.0, 30.0], 0.0),   # the first stays: lower
+            (0.005, co.CoarseConfig(), [0.0], 0.0),                            # good enough: no retry
+            (0.02, co.CoarseConfig(mode="paper"), [0.0], 0.0),
+            (0.02, co.CoarseConfig(retry_turns_deg=()), [0.0], 0.0)]:
+        calls.clear()
+        res = co.coarse_estimate(r, model, cam, mask, None, cfg)
+        assert calls == want and res.n_hypotheses == 100 * len(want)
+        assert res.T_camera_shaft[0, 0] - 1 == win          # the search it came from
+        assert res.loss == (first if win == 0.0 else 0.002)
+
+
 def test_coarse_single_frame(setup):
     from surgipose.coarse import CoarseConfig, coarse_estimate
 

@@ -56,6 +56,10 @@ class CoarseConfig:
     joint_search_k: int = 2            # best refined candidates whose wrist / jaws are searched again
     joint_keep: int = 3                # joint configurations per candidate refined after that search
     good_cost: float = 0.003           # a refined candidate this good ends the search early
+    retry_cost: float = 0.006          # a winner costing more than this is searched again with the mask's shaft line
+    retry_turns_deg: tuple = (30.0, -30.0, 90.0)   # turned by these angles (in order, until one
+                                       # costs under good_cost; the lowest cost wins): a tool clipped by the image
+                                       # border close to its wrist shows too little shaft for the line (() : off)
     n_roll: int = 12
     line_depth_factors: tuple = (0.85, 1.0, 1.15)      # shaft-line hypotheses (line_hypotheses)
     line_incl_deg: tuple = (-15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0)
@@ -196,7 +200,7 @@ def _shaft_rotation(d_cam: np.ndarray, roll: float) -> np.ndarray:
     return np.stack([x, y, z], 1) @ rotvec_to_matrix([0, 0, roll])
 
 
-def line_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
+def line_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig, turn_deg: float = 0.0):
     """Hypotheses whose shaft axis projects onto the mask's shaft line (:func:`mask_geometry`),
     whatever the wrist does.
 
@@ -205,8 +209,11 @@ def line_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig):
     (positive: the shaft runs away from the camera toward the tip).  For each inclination x depth x
     roll x wrist / jaw state the tool slides along its axis until its tip is nearest the mask's
     distal end, so a bent wrist does not pull the shaft off its line (as anchoring the shaft at the
-    tip does)."""
+    tip does).  ``turn_deg``: the line turned about its point by this angle (the coarse retry)."""
     far, ax, width, c, band = mask_geometry(mask, with_band=True)
+    if turn_deg:
+        a = math.radians(turn_deg)
+        ax = np.array([math.cos(a) * ax[0] - math.sin(a) * ax[1], math.sin(a) * ax[0] + math.cos(a) * ax[1]])
     f = 0.5 * (camera.fx + camera.fy)
     Kinv = np.linalg.inv(camera.K)
     u_far = Kinv @ np.array([far[0], far[1], 1.0])
@@ -283,11 +290,34 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
     ``fine``: an exact renderer (:class:`~surgipose.render.mesh.MeshRenderer`) for the last step: the
     ``cfg.fine_candidates`` best distinct states are refined with it and its cost picks the winner
     (the search renderer's model error can rank a wrong basin first), then the wrist / jaw grid is
-    scored with it at the winner's shaft pose; the cost returned is its cost."""
+    scored with it at the winner's shaft pose; the cost returned is its cost.
+
+    A winner costing more than ``cfg.retry_cost`` (mode "fast") is searched again with the mask's
+    shaft line turned by each of ``cfg.retry_turns_deg`` until one costs under ``cfg.good_cost``; the
+    lowest cost wins."""
     cfg = cfg or CoarseConfig()
     t0 = time.perf_counter()
     if mask.sum() < 10:
         raise ValueError("mask too small for a coarse estimate")
+    best = _coarse_once(renderer, model, camera, mask, image, cfg, fine, 0.0)
+    n = best.n_hypotheses
+    if cfg.mode != "paper" and best.loss > cfg.retry_cost:
+        for turn in cfg.retry_turns_deg:
+            try:
+                r = _coarse_once(renderer, model, camera, mask, image, cfg, fine, turn)
+            except ValueError:
+                continue
+            n += r.n_hypotheses
+            if r.loss < best.loss:
+                best = r
+            if best.loss < cfg.good_cost:
+                break
+    return replace(best, n_hypotheses=n, seconds=time.perf_counter() - t0)
+
+
+def _coarse_once(renderer, model, camera, mask, image, cfg: CoarseConfig, fine, turn_deg: float) -> CoarseResult:
+    """One search of :func:`coarse_estimate` (the shaft line turned by ``turn_deg``)."""
+    t0 = time.perf_counter()
     dtype = torch.float32
     lm = LMConfig(max_iters=cfg.lm_iters)
     Ks, views, wins = make_views(camera, mask, image if lm.uses_rgb else None, cfg.refine_size, cfg.full_size,
@@ -302,7 +332,7 @@ def coarse_estimate(renderer, model, camera: Camera, mask: np.ndarray, image: np
         cands = [(res.T_camera_shaft[i].double().numpy(), res.q[i].double().numpy()) for i in order if res.ok[i]]
         best = _polish(renderer, model, Ks, views, cands, lm)
     else:
-        Ts, qs = line_hypotheses(model, camera, mask, cfg)
+        Ts, qs = line_hypotheses(model, camera, mask, cfg, turn_deg)
         if len(Ts) == 0:
             raise ValueError("no valid coarse hypothesis (every one puts the tool behind the camera)")
         sw = cfg.weights if cfg.score_rgb else replace(cfg.weights, rgb=0.0)
