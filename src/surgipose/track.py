@@ -262,10 +262,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                              or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"]))
                         and not _twin_vetoed(renderer, fine, model, camera, m, prev, twin["prev"], cfg, stage)):
                     for k, tw in twin["rows"]:
-                        r = pending[k]
-                        r.update(KinematicsTable.from_states(model, [r["frame"]], [r["time_s"]], tw[1][None],
-                                                             tw[2][None]).row(0))
-                        r.update(loss=tw[3], iou=tw[4])
+                        _replace_row(model, pending[k], *tw[1:5])
                     prev, vel, search = twin["prev"], twin["vel"], twin["search"]
                 twin = None
             if twin is None and back is not None and len(back) > cfg.backfill and back[-1][1] == prev_ok:
@@ -447,23 +444,26 @@ def _backfill(renderer, model, camera, back, pending, last, vel, cfg: TrackConfi
                    False, fine, mode, None, None, no_coarse=True)
         if res[0] != "tracked":
             break
-        r = pending[k]
-        if res[3] <= cfg.backfill_tie * float(r["loss"]):
-            r.update(KinematicsTable.from_states(model, [r["frame"]], [r["time_s"]], res[1][None], res[2][None]).row(0))
-            r.update(loss=res[3], iou=res[4])
+        if res[3] <= cfg.backfill_tie * float(pending[k]["loss"]):
+            _replace_row(model, pending[k], *res[1:5])
             stage["n_backfilled"] = stage.get("n_backfilled", 0) + 1
         bvel = (res[1], state[0]) if idx == nxt - 1 else None
         state, nxt = (res[1], res[2]), idx
+
+
+def _replace_row(model, row: dict, T, q, loss, iou):
+    """A held row takes another estimate of its frame (its status and timing stay)."""
+    row.update(KinematicsTable.from_states(model, [row["frame"]], [row["time_s"]], T[None], q[None]).row(0))
+    row.update(loss=loss, iou=iou)
 
 
 def _held(cfg: TrackConfig, cost: float) -> TrackConfig:
     """``cfg`` with its per-frame LMs' priors set for a frame whose recent fits cost ``cost``: the
     rotation's ``cfg.rot_prior`` x cost per rad^2, the joints' at least ``cfg.q_prior`` x cost
     (unchanged when both are 0)."""
-    w = cfg.rot_prior * cost
-    if not (w > 0 or cfg.q_prior * cost > 0):
+    w, wq = cfg.rot_prior * cost, cfg.q_prior * cost
+    if not (w > 0 or wq > 0):
         return cfg
-    wq = cfg.q_prior * cost
     return replace(cfg, **{k: replace(getattr(cfg, k), w_prior_rot=w, w_prior_q=max(getattr(cfg, k).w_prior_q, wq))
                            for k in ("lm", "fine_lm", "exact_lm")})
 
