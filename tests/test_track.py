@@ -271,6 +271,56 @@ def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisatio
     assert base.lm.w_prior_rot == 0.0 and base.q_prior * 1e-3 > base.lm.w_prior_q
 
 
+@pytest.mark.parametrize("held_better", [True, False])
+def test_a_suspect_fit_while_the_priors_wait_is_also_fitted_held(tmp_path, builtin_tool, video, monkeypatch,
+                                                                 held_better):
+    """While the priors wait after a re-initialisation (rot_prior_after), a suspect tracked fit is
+    fitted again from the same start with the priors on (no coarse fallback), and the lower cost is
+    the frame's row (its iterations summed); frames that are not suspect are fitted once."""
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    ms = MaskSource(paths["masks"])
+    now, calls = [], []
+
+    def mask(i):
+        now.append(i)
+        return ms[i]
+
+    one = trk._one
+
+    def fake(renderer, model, camera, m, rgb, prev, vel, cfg, *a, **k):
+        res = one(renderer, model, camera, m, rgb, prev, vel, cfg, *a, **k)
+        if now[-1] == 4 and res[0] == "tracked":
+            held = cfg.lm.w_prior_rot > 0
+            res = (*res[:3], res[3] * (50.0 if not held else 1.0 if held_better else 100.0), *res[4:])
+            calls.append((held, k.get("no_coarse", False), res[3], res[5]))
+        elif now[-1] > 0:
+            calls.append((cfg.lm.w_prior_rot > 0, k.get("no_coarse", False), None, None))
+        return res
+
+    monkeypatch.setattr(trk, "_one", fake)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, backfill=0, rot_prior_after=10)
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 7), mask, tmp_path / "k.csv", cfg)
+    est = read_csv(tmp_path / "k.csv")
+    st, loss, its = list(est.extras["status"]), np.asarray(est.extras["loss"], float), est.extras["iterations"]
+    assert st == ["reinitialised"] + ["tracked"] * 6
+    f4 = [c for c in calls if c[2] is not None]
+    assert [c[:2] for c in f4] == [(False, False), (True, True)]       # free, then held without the coarse search
+    if held_better:                        # (a kept 50x frame is a glitch: the next frames start two back)
+        assert sum(c[:2] == (True, True) for c in calls) == 1           # only the suspect frame is fitted twice
+    free, held = f4
+    keep = held if held_better else free
+    assert loss[4] == pytest.approx(keep[2], rel=1e-6)
+    assert int(float(its[4])) == (free[3] + held[3] if held_better else free[3])
+
+
 @pytest.mark.parametrize("backfill", [10, 0])
 def test_frames_after_a_reinitialisation_are_fitted_again_backward(tmp_path, builtin_tool, video, monkeypatch,
                                                                   backfill):
@@ -401,9 +451,9 @@ def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_to
     assert summ["status_counts"]["no_mask"] == 30 and set(summ["seconds_per_stage"]) >= {"decode", "optimise"}
     assert summ["seconds_per_stage"]["coarse"] > 0 and summ["fps_excluding_coarse"] > summ["fps"] > 0
     assert isinstance(summ["kernels_compiled"], int) and summ["kernels_compiled"] >= 0
-    sm = read_csv(tmp_path / "o" / "kinematics_smoothed.csv")          # --smooth 5 by default
+    sm = read_csv(tmp_path / "o" / "kinematics_smoothed.csv")          # --smooth 11 by default
     assert list(sm.frame) == list(est.frame) and list(sm.extras["status"]) == st
-    assert np.isnan(sm.T_camera_tooltip[10:40]).all() and summ["smoothed"]["window_frames"] == 5
+    assert np.isnan(sm.T_camera_tooltip[10:40]).all() and summ["smoothed"]["window_frames"] == 11
     tip_s = np.linalg.norm(sm.T_camera_tooltip[41:, :3, 3] - gt.T_camera_tooltip[41:, :3, 3], axis=1) * 1e3
     assert np.median(tip_s) < 3.0
 

@@ -2,21 +2,33 @@
 
 Per-frame fits on SAM2-like masks jitter, and a single bad mask can throw one frame's jaw or wrist
 off by 10-15 deg while its neighbours are right.  :func:`smooth_table` replaces every valid frame's
-state by the **running median** of the valid states within ``window`` frames around it (an isolated
-spike does not move a median, a real motion of a few frames' length does), in the tool state the
-tracker estimates:
+state by a robust estimate from the valid states within ``window`` frames around it, in the tool state
+the tracker estimates (``SmoothConfig.method``):
 
-* shaft position (``T_camera_shaft`` translation) and the dVRK joints (pitch, yaw, jaw): per-coordinate
-  median;
-* shaft orientation: the quaternion median per component of the window's quaternions, signs aligned
-  with the centre frame's, renormalised (a close approximation of the rotation median for the small
-  spreads within a window);
-* the tool tip is then recomputed from the smoothed state by FK, so the table stays consistent.
+* ``"local"`` (default): the shaft pose and the wrist pitch and yaw by a **robust local quadratic fit**
+  over time (each frame's own window of ``window`` frames; Tukey-biweight iterations drop a bad frame
+  from its neighbours' fits).  The rotation is fitted in the tangent space of the frame's own rotation
+  (rotation vectors of ``R_i^T R_j``), the position in metres.  A quadratic follows a motion's
+  acceleration, which a median or a mean lags; the fit averages the jitter of ~``window`` frames.  The
+  jaw opens and closes in a few frames (a step a quadratic would round off), so it takes the running
+  median of ``jaw_window`` frames instead;
+* ``"median"``: every coordinate by the **running median** of ``window`` frames (shaft position and dVRK
+  joints per coordinate; the orientation by the per-component median of the window's quaternions, signs
+  aligned with the centre frame's, renormalised): an isolated spike does not move a median, a real
+  motion of a few frames' length does.
+
+The tool tip is then recomputed from the smoothed state by FK, so the table stays consistent.
 
 Frames are only smoothed with frames of the same **segment**: a lost / no-mask frame, a missing
-frame or a re-initialisation starts a new one (a jump is not motion).  The window stays centred on its
-frame, shrinking near a segment's ends (a one-sided median would lag the motion); the first and last
-frame of a segment and invalid frames are left as they are.
+frame or a re-initialisation starts a new one (a jump is not motion).  A median's window stays
+centred on its frame, shrinking near a segment's ends (a one-sided median would lag the motion); a
+local fit uses what the segment holds of its window on either side (a fit extrapolates without that
+lag).  A frame with fewer than 3 valid frames of its segment in its window, and invalid frames, are
+left as they are.
+
+Measured on the 16 60-frame bench rows (both tool models, exact and noisy masks) against the median
+of 5: mean tool-tip rotation error 0.99 -> 0.87 deg, ADE 0.51 -> 0.45 mm, jaw unchanged, within 5 mm /
+5 deg on average unchanged; on a 300-frame noisy dvrk_model video ADE 0.84 -> 0.67 mm.
 """
 from __future__ import annotations
 
@@ -24,18 +36,34 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import matrix_from_quat_xyzw, quat_xyzw_from_matrix
+from .geometry import matrix_from_quat_xyzw, quat_xyzw_from_matrix, rotvec_from_matrix, rotvec_to_matrix
 from .joints import q_dvrk_to_model
 from .table import KinematicsTable
 
 
+METHODS = ("local", "median")
+
+
 @dataclass
 class SmoothConfig:
-    window: int = 5            # frames (odd): the median is taken over window // 2 frames on each side
+    window: int = 11           # frames (odd): window // 2 frames on each side
+    method: str = "local"      # "local" (robust local quadratic; jaw by median) or "median" (module docstring)
+    jaw_window: int = 5        # "local": the jaw's running-median window (odd)
+    degree: int = 2            # "local": degree of the polynomial in time
+    tukey_c: float = 4.685     # "local": Tukey biweight cut-off, x the window's robust residual scale
+    robust_iters: int = 3      # "local": fits per frame, the first unweighted, each next weighted by the last one's
+                               # residuals (1: plain least squares)
 
     def __post_init__(self):
-        if self.window < 1 or self.window % 2 == 0:
-            raise ValueError(f"smoothing window must be an odd number of frames >= 1 (got {self.window})")
+        for name in ("window", "jaw_window"):
+            v = getattr(self, name)
+            if v < 1 or v % 2 == 0:
+                what = "smoothing window" if name == "window" else "jaw smoothing window"
+                raise ValueError(f"{what} must be an odd number of frames >= 1 (got {v})")
+        if self.method not in METHODS:
+            raise ValueError(f"unknown smoothing method '{self.method}' ({' | '.join(METHODS)})")
+        if self.degree < 0:
+            raise ValueError(f"smoothing polynomial degree must be >= 0 (got {self.degree})")
 
 
 def _segments(table: KinematicsTable) -> np.ndarray:
@@ -52,35 +80,89 @@ def _segments(table: KinematicsTable) -> np.ndarray:
 
 
 def smooth_table(table: KinematicsTable, model, cfg: SmoothConfig | None = None) -> KinematicsTable:
-    """The table with every valid frame's state replaced by the running median (module docstring).
-    Rows are in frame order; extras (status, loss, ...) are kept."""
+    """The table with every valid frame's state smoothed (module docstring).  Rows are in frame order;
+    extras (status, loss, ...) are kept."""
     cfg = cfg or SmoothConfig()
     if np.any(np.diff(table.frame) < 0):
         raise ValueError(f"{table.source or 'table'}: rows must be in frame order to be smoothed")
-    h = cfg.window // 2
     valid = table.valid
     seg = _segments(table)
-    T = table.T_camera_shaft.copy()
-    q = table.q.copy()
-    d = table.dvrk
-    quats = np.full((len(table), 4), np.nan)
-    quats[valid] = quat_xyzw_from_matrix(table.T_camera_shaft[valid, :3, :3])
     fr = table.frame.astype(int)
     same = lambda i, j: 0 <= j < len(table) and valid[j] and seg[j] == seg[i] and abs(fr[j] - fr[i]) == abs(j - i)
+    T = table.T_camera_shaft.copy()
+    d = table.dvrk.copy()
+    if cfg.method == "median":
+        _median(table, cfg.window, same, T, d, range(3), rotation=True)
+    else:
+        _local(table, cfg, same, T, d)
+        _median(table, cfg.jaw_window, same, T, d, [2], rotation=False)
+    q = table.q.copy()
+    q[valid] = model.spec.limits.project(q_dvrk_to_model(d[valid]))
+    out = KinematicsTable.from_states(model, table.frame, table.time_s, T, q, table.extras)
+    out.T_camera_tooltip[~valid] = table.T_camera_tooltip[~valid]      # invalid rows: as they were
+    out.source = table.source
+    return out
+
+
+def _median(table: KinematicsTable, window: int, same, T, d, joints, rotation: bool):
+    """Running median (centred window, shrinking at a segment's ends) of the dVRK ``joints`` columns
+    of ``d`` and, with ``rotation``, of the shaft pose into ``T``; a window of fewer than 3 leaves a
+    frame as it is."""
+    h = window // 2
+    src_T, src_d = table.T_camera_shaft, table.dvrk
+    valid = table.valid
+    quats = np.full((len(table), 4), np.nan)
+    if rotation:
+        quats[valid] = quat_xyzw_from_matrix(src_T[valid, :3, :3])
     for i in np.flatnonzero(valid):
-        r = 0                      # the window is kept centred (no lag at a segment's ends): it shrinks there
+        r = 0
         while r < h and same(i, i - r - 1) and same(i, i + r + 1):
             r += 1
         if r == 0:                 # a median of fewer than 3 is no filter
             continue
         nb = list(range(i - r, i + r + 1))
-        T[i, :3, 3] = np.median(table.T_camera_shaft[nb, :3, 3], axis=0)
-        q[i] = q_dvrk_to_model(np.median(d[nb], axis=0))
-        Q = quats[nb] * np.sign(quats[nb] @ quats[i])[:, None]
-        m = np.median(Q, axis=0)
-        T[i, :3, :3] = matrix_from_quat_xyzw(m / np.linalg.norm(m))
-    q[valid] = model.spec.limits.project(q[valid])
-    out = KinematicsTable.from_states(model, table.frame, table.time_s, T, q, table.extras)
-    out.T_camera_tooltip[~valid] = table.T_camera_tooltip[~valid]      # invalid rows: as they were
-    out.source = table.source
-    return out
+        for k in joints:
+            d[i, k] = np.median(src_d[nb, k])
+        if rotation:
+            T[i, :3, 3] = np.median(src_T[nb, :3, 3], axis=0)
+            Q = quats[nb] * np.sign(quats[nb] @ quats[i])[:, None]
+            m = np.median(Q, axis=0)
+            T[i, :3, :3] = matrix_from_quat_xyzw(m / np.linalg.norm(m))
+
+
+# residual units of the robust weights: 1 mm of position ~ 1 deg of rotation ~ 1 deg of a joint
+_SCALE = np.array([1e-3] * 3 + [np.radians(1.0)] * 5)
+
+
+def _local(table: KinematicsTable, cfg: SmoothConfig, same, T, d):
+    """Robust local polynomial fit of the shaft pose and the wrist pitch / yaw (columns 0, 1 of ``d``)."""
+    h = cfg.window // 2
+    src_T, src_d = table.T_camera_shaft, table.dvrk
+    fr = table.frame.astype(float)
+    for i in np.flatnonzero(table.valid):
+        lo = hi = i
+        while lo - 1 >= i - h and same(i, lo - 1):
+            lo -= 1
+        while hi + 1 <= i + h and same(i, hi + 1):
+            hi += 1
+        nb = np.arange(lo, hi + 1)
+        if len(nb) < 3:
+            continue
+        Ri = src_T[i, :3, :3]
+        X = np.concatenate([src_T[nb, :3, 3], rotvec_from_matrix(Ri.T @ src_T[nb, :3, :3]), src_d[nb, :2]], axis=1)
+        A = np.vander(fr[nb] - fr[i], min(cfg.degree, len(nb) - 2) + 1, increasing=True)
+        w = np.ones(len(nb))
+        for _ in range(max(cfg.robust_iters, 1)):
+            sw = np.sqrt(w)[:, None]
+            coef = np.linalg.lstsq(A * sw, X * sw, rcond=None)[0]
+            res = (X - A @ coef) / _SCALE
+            r = np.maximum.reduce([np.linalg.norm(res[:, a:b], axis=1) for a, b in ((0, 3), (3, 6), (6, 8))])
+            u = r / (cfg.tukey_c * 1.4826 * np.median(r) + 1e-12)
+            w_new = np.where(u < 1.0, (1.0 - u ** 2) ** 2, 0.0)
+            if np.count_nonzero(w_new) < A.shape[1] + 1:     # too few frames left to fit: keep the last weights
+                break
+            w = w_new
+        x = coef[0]              # the fit at the frame itself (t = 0)
+        T[i, :3, 3] = x[:3]
+        T[i, :3, :3] = Ri @ rotvec_to_matrix(x[3:6])
+        d[i, :2] = x[6:8]

@@ -64,7 +64,8 @@ class TrackConfig:
                                        # costs ~1e-5 and is barely held (0: off) ...
     q_prior: float = 20.0              # ... and the joints' prior (the LMs' w_prior_q) at least this x that cost
     rot_prior_after: int = 10          # ... from this many frames after a re-initialisation on (a fresh start may sit
-                                       # on a near tie of the silhouette, which the next frames' motion breaks)
+                                       # on a near tie of the silhouette, which the next frames' motion breaks;
+                                       # a suspect fit meanwhile is also fitted held, and the lower cost wins)
     backfill: int = 10                 # once this many frames after a re-initialisation have tracked, those frames are
                                        # fitted again backward from the last (each from the one after it, with its
                                        # velocity), and a row is replaced where that fit costs at most backfill_tie x its
@@ -180,14 +181,24 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 kept0 = stage.get("n_joint_kept", 0)
                 consecutive = prev is not None and prev_ok == idx - 1
                 usual = max(float(np.median(recent)), cfg.recent_floor) if recent else None
-                cfg_f = _held(cfg, float(np.median(recent)) / max(idx - prev_ok, 1)
-                              if recent and prev_ok is not None and idx - last_init > cfg.rot_prior_after else 0.0)
+                held = (_held(cfg, float(np.median(recent)) / max(idx - prev_ok, 1))
+                        if recent and prev_ok is not None else cfg)
+                waiting = idx - last_init <= cfg.rot_prior_after       # the priors wait after a fresh start
+                cfg_f = cfg if waiting else held
                 status, T, q, loss, iou, nit, ran, search_new = _one(
                     renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg_f, allow, stage, jc, fine,
                     mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect,
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
                     alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None)
+                if (waiting and held is not cfg and status == "tracked" and not ran
+                        and loss > _suspect(cfg, usual)):
+                    # a suspect fit while the priors wait: the held fit from the same start, where it
+                    # explains the frame better (the free fit wandered along a near tie)
+                    h = _one(renderer, model, camera, m, None, prev, vel, held, False, stage, False, fine, mode,
+                             search if consecutive else None, None, no_coarse=True)
+                    if h[0] == "tracked" and h[3] < loss:
+                        status, T, q, loss, iou, nit, search_new = *h[:5], nit + h[5], h[7]
                 # one suspect frame after a good one (a bad mask, most often) is reported as it is and
                 # the coarse search waits for the next; one far worse than that is no state to start from
                 suspect = _suspect(cfg, usual)

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 
-SMOOTH_FRAMES = 5       # default running-median window of kinematics_smoothed.csv (smooth.SmoothConfig)
+SMOOTH_FRAMES = 11      # default window of kinematics_smoothed.csv (smooth.SmoothConfig: robust local quadratic)
 
 
 def register(sub):
@@ -26,8 +26,9 @@ def register(sub):
                    help="renderer of the final refinement of every frame: the tool's exact meshes (default) or "
                         "the round cones fitted to them, which the search always uses (faster, less exact)")
     p.add_argument("--smooth", type=int, default=SMOOTH_FRAMES, metavar="N",
-                   help="also write kinematics_smoothed.csv: each frame's state the running median of N frames "
-                        "(odd; default 5; 0: off). kinematics.csv keeps the per-frame estimates")
+                   help="also write kinematics_smoothed.csv: each frame's pose and wrist from a robust quadratic fit "
+                        "over the N frames around it, the jaw a 5-frame running median (odd; default 11; 0: off). "
+                        "kinematics.csv keeps the per-frame estimates")
     p.set_defaults(func=run_track)
     d = sub.add_parser("demo", help="render a short synthetic video with the built-in tool, track it, print errors")
     d.add_argument("--out", default="surgipose_demo")
@@ -113,7 +114,8 @@ def run_track(args):
         from ..smooth import smooth_table
 
         smooth_table(table, model, smooth_cfg).write_csv(out / "kinematics_smoothed.csv")
-        summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth}
+        summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth,
+                               "method": smooth_cfg.method, "jaw_window_frames": smooth_cfg.jaw_window}
     write_trajectory_plot(table, out / "trajectory.png")
     if not getattr(args, "no_overlay", False):
         t1 = time.perf_counter()
