@@ -45,6 +45,8 @@ def main():
                     help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
     ap.add_argument("--smooth", type=int, default=11,
                     help="also report the smoothed trajectory (smooth.SmoothConfig, this window; rows '+smN'; 0: off)")
+    ap.add_argument("--smooth-method", default="local", choices=["local", "median"],
+                    help="smoothing method (smooth.SmoothConfig.method; rows '+medN' for the running median)")
     ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
                     help="renderer of the refinements: the exact mesh (default) or the search renderer's cones")
     ap.add_argument("--size", default="640x480", help="video size WxH (another camera: a check that nothing is tuned "
@@ -98,7 +100,9 @@ def main():
                 ms_frame = summ["ms_per_frame_median"]
                 runs = [(mk, est)]
                 if a.smooth > 1:
-                    runs.append((f"{mk}+sm{a.smooth}", smooth_table(est, model, SmoothConfig(a.smooth))))
+                    tag = "sm" if a.smooth_method == "local" else "med"
+                    runs.append((f"{mk}+{tag}{a.smooth}",
+                                 smooth_table(est, model, SmoothConfig(a.smooth, method=a.smooth_method))))
                 for label, tab in runs:
                     r = evaluate(tab, gt, model=model)
                     row = [traj, label, r["ade_mm"], r["fde_mm"], r["error_z_mean_mm"], r["wrist_pitch_mae_deg"],
