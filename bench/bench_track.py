@@ -43,10 +43,10 @@ def main():
                     help="paper: the seed's configuration (3x3x36 coarse, SSIM+MSE Adam, <= 10 iterations per frame)")
     ap.add_argument("--joint-prior", type=float, default=None,
                     help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
-    ap.add_argument("--smooth", type=int, default=11,
-                    help="also report the smoothed trajectory (smooth.SmoothConfig, this window; rows '+smN'; 0: off)")
-    ap.add_argument("--smooth-method", default="local", choices=["local", "median"],
-                    help="smoothing method (smooth.SmoothConfig.method; rows '+medN' for the running median)")
+    ap.add_argument("--smooth", type=int, default=5,
+                    help="also report the smoothed trajectory (smooth.SmoothConfig, this window; 0: off)")
+    ap.add_argument("--smooth-method", default="median", choices=["median", "local"],
+                    help="smoothing method (smooth.SmoothConfig.method): rows '+medN' (running median) or '+smN' (local fit)")
     ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
                     help="renderer of the refinements: the exact mesh (default) or the search renderer's cones")
     ap.add_argument("--size", default="640x480", help="video size WxH (another camera: a check that nothing is tuned "

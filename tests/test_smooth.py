@@ -107,7 +107,7 @@ def _errors(model, s, T, q):
 def test_local_fit_follows_accelerating_motion_and_averages_jitter(builtin_tool):
     T, q = _accelerating_states()
     st = ["reinitialised"] + ["tracked"] * (N - 1)
-    exact = smooth_table(_table(builtin_tool, T, q, st), builtin_tool, SmoothConfig(11))
+    exact = smooth_table(_table(builtin_tool, T, q, st), builtin_tool, SmoothConfig(11, method="local"))
     pos, ang, jnt = _errors(builtin_tool, exact, T, q)
     assert pos.max() < 0.01 and ang.max() < 0.05 and jnt.max() < 0.05      # a quadratic passes unchanged
     # per-frame jitter: 1 mm, 2 deg about a random axis, 2 deg on each joint
@@ -119,12 +119,12 @@ def test_local_fit_follows_accelerating_motion_and_averages_jitter(builtin_tool)
     qn = q_dvrk_to_model(d)
     noisy = _table(builtin_tool, Tn, qn, st)
     raw = _errors(builtin_tool, noisy, T, q)
-    loc = _errors(builtin_tool, smooth_table(noisy, builtin_tool, SmoothConfig(11)), T, q)
+    loc = _errors(builtin_tool, smooth_table(noisy, builtin_tool, SmoothConfig(11, method="local")), T, q)
     med = _errors(builtin_tool, smooth_table(noisy, builtin_tool, SmoothConfig(5, method="median")), T, q)
     for k in range(2):                            # position, rotation: the local fit averages more than the median
         assert loc[k].mean() < 0.7 * raw[k].mean() and loc[k].mean() < med[k].mean(), (k, raw[k].mean(), loc[k].mean(), med[k].mean())
     assert loc[2][:, :2].mean() < 0.7 * raw[2][:, :2].mean()              # wrist pitch and yaw
-    np.testing.assert_allclose(smooth_table(noisy, builtin_tool, SmoothConfig(11)).dvrk[:, 2],
+    np.testing.assert_allclose(smooth_table(noisy, builtin_tool, SmoothConfig(11, method="local")).dvrk[:, 2],
                                smooth_table(noisy, builtin_tool, SmoothConfig(5, method="median")).dvrk[:, 2])  # jaw: median of 5
 
 
@@ -134,13 +134,13 @@ def test_local_fit_drops_a_bad_frame_from_its_neighbours(builtin_tool):
     T2 = T.copy()
     T2[15, :3, 3] += [0.008, 0.0, 0.0]            # one frame 8 mm off
     T2[15, :3, :3] = Rotation.from_rotvec([0.0, 0.3, 0.0]).as_matrix() @ T[15, :3, :3]   # and 17 deg
-    s = smooth_table(_table(builtin_tool, T2, q, st), builtin_tool, SmoothConfig(11))
+    s = smooth_table(_table(builtin_tool, T2, q, st), builtin_tool, SmoothConfig(11, method="local"))
     pos, ang, _ = _errors(builtin_tool, s, T, q)
     assert pos.max() < 0.05 and ang.max() < 0.1, (pos.max(), ang.max())   # the bad frame too, from its neighbours
     fk = KinematicsTable.from_states(builtin_tool, s.frame, s.time_s, s.T_camera_shaft, s.q)
     np.testing.assert_allclose(s.T_camera_tooltip, fk.T_camera_tooltip, atol=1e-12)
     # without the robust weights the bad frame drags its neighbours
-    plain = smooth_table(_table(builtin_tool, T2, q, st), builtin_tool, SmoothConfig(11, robust_iters=1))
+    plain = smooth_table(_table(builtin_tool, T2, q, st), builtin_tool, SmoothConfig(11, method="local", robust_iters=1))
     assert _errors(builtin_tool, plain, T, q)[0][12:19].max() > 0.3
 
 
@@ -154,6 +154,6 @@ def test_local_fit_stays_within_its_segment(builtin_tool):
     T2[20] = np.nan
     q2 = q.copy()
     q2[20] = np.nan
-    s = smooth_table(_table(builtin_tool, T2, q2, st), builtin_tool, SmoothConfig(11))
+    s = smooth_table(_table(builtin_tool, T2, q2, st), builtin_tool, SmoothConfig(11, method="local"))
     np.testing.assert_allclose(s.T_camera_shaft[8:20, :3, 3], T2[8:20, :3, 3], atol=1e-5)   # each side fitted alone
     assert np.isnan(s.T_camera_tooltip[20]).all() and s.extras["status"][20] == "no_mask"

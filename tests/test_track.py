@@ -451,9 +451,10 @@ def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_to
     assert summ["status_counts"]["no_mask"] == 30 and set(summ["seconds_per_stage"]) >= {"decode", "optimise"}
     assert summ["seconds_per_stage"]["coarse"] > 0 and summ["fps_excluding_coarse"] > summ["fps"] > 0
     assert isinstance(summ["kernels_compiled"], int) and summ["kernels_compiled"] >= 0
-    sm = read_csv(tmp_path / "o" / "kinematics_smoothed.csv")          # --smooth 11 by default
+    sm = read_csv(tmp_path / "o" / "kinematics_smoothed.csv")          # --smooth 5 by default
     assert list(sm.frame) == list(est.frame) and list(sm.extras["status"]) == st
-    assert np.isnan(sm.T_camera_tooltip[10:40]).all() and summ["smoothed"]["window_frames"] == 11
+    assert np.isnan(sm.T_camera_tooltip[10:40]).all() and summ["smoothed"]["window_frames"] == 5
+    assert summ["smoothed"]["method"] == "median"
     tip_s = np.linalg.norm(sm.T_camera_tooltip[41:, :3, 3] - gt.T_camera_tooltip[41:, :3, 3], axis=1) * 1e3
     assert np.median(tip_s) < 3.0
 

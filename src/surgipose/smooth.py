@@ -5,17 +5,17 @@ off by 10-15 deg while its neighbours are right.  :func:`smooth_table` replaces 
 state by a robust estimate from the valid states within ``window`` frames around it, in the tool state
 the tracker estimates (``SmoothConfig.method``):
 
-* ``"local"`` (default): the shaft pose and the wrist pitch and yaw by a **robust local quadratic fit**
+* ``"median"`` (default): every coordinate by the **running median** of ``window`` frames (shaft position
+  and dVRK joints per coordinate; the orientation by the per-component median of the window's
+  quaternions, signs aligned with the centre frame's, renormalised): an isolated spike does not move a
+  median, a real motion of a few frames' length does;
+* ``"local"``: the shaft pose and the wrist pitch and yaw by a **robust local quadratic fit**
   over time (each frame's own window of ``window`` frames; Tukey-biweight iterations drop a bad frame
   from its neighbours' fits).  The rotation is fitted in the tangent space of the frame's own rotation
   (rotation vectors of ``R_i^T R_j``), the position in metres.  A quadratic follows a motion's
   acceleration, which a median or a mean lags; the fit averages the jitter of ~``window`` frames.  The
   jaw opens and closes in a few frames (a step a quadratic would round off), so it takes the running
-  median of ``jaw_window`` frames instead;
-* ``"median"``: every coordinate by the **running median** of ``window`` frames (shaft position and dVRK
-  joints per coordinate; the orientation by the per-component median of the window's quaternions, signs
-  aligned with the centre frame's, renormalised): an isolated spike does not move a median, a real
-  motion of a few frames' length does.
+  median of ``jaw_window`` frames instead.
 
 The tool tip is then recomputed from the smoothed state by FK, so the table stays consistent.
 
@@ -26,9 +26,12 @@ local fit uses what the segment holds of its window on either side (a fit extrap
 lag).  A frame with fewer than 3 valid frames of its segment in its window, and invalid frames, are
 left as they are.
 
-Measured on the 16 60-frame bench rows (both tool models, exact and noisy masks) against the median
-of 5: mean tool-tip rotation error 0.99 -> 0.87 deg, ADE 0.51 -> 0.45 mm, jaw unchanged, within 5 mm /
-5 deg on average unchanged; on a 300-frame noisy dvrk_model video ADE 0.84 -> 0.67 mm.
+Measured (``local`` with ``window=11`` against the median of 5): on the 16 60-frame bench rows (both tool
+models, exact and noisy masks) mean tool-tip rotation error 0.99 -> 0.87 deg, ADE 0.51 -> 0.45 mm, jaw
+unchanged, within 5 mm / 5 deg on average unchanged; on a 300-frame noisy dvrk_model video ADE 0.84 ->
+0.67 mm.  But where the motion turns faster than a quadratic over the window follows (the 30-frame demo,
+exact masks) it rounds the turns: ADE 0.53 mm against the median's 0.13 and the raw 0.20 (window 7:
+0.23).  The median therefore stays the default; ``local`` suits long noisy videos of slow motion.
 """
 from __future__ import annotations
 
@@ -46,8 +49,8 @@ METHODS = ("local", "median")
 
 @dataclass
 class SmoothConfig:
-    window: int = 11           # frames (odd): window // 2 frames on each side
-    method: str = "local"      # "local" (robust local quadratic; jaw by median) or "median" (module docstring)
+    window: int = 5            # frames (odd): window // 2 frames on each side
+    method: str = "median"     # "median" (running median) or "local" (robust local quadratic; jaw by median): module docstring
     jaw_window: int = 5        # "local": the jaw's running-median window (odd)
     degree: int = 2            # "local": degree of the polynomial in time
     tukey_c: float = 4.685     # "local": Tukey biweight cut-off, x the window's robust residual scale

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 
-SMOOTH_FRAMES = 11      # default window of kinematics_smoothed.csv (smooth.SmoothConfig: robust local quadratic)
+SMOOTH_FRAMES = 5       # default window of kinematics_smoothed.csv (smooth.SmoothConfig: running median)
 
 
 def register(sub):
@@ -26,9 +26,12 @@ def register(sub):
                    help="renderer of the final refinement of every frame: the tool's exact meshes (default) or "
                         "the round cones fitted to them, which the search always uses (faster, less exact)")
     p.add_argument("--smooth", type=int, default=SMOOTH_FRAMES, metavar="N",
-                   help="also write kinematics_smoothed.csv: each frame's pose and wrist from a robust quadratic fit "
-                        "over the N frames around it, the jaw a 5-frame running median (odd; default 11; 0: off). "
-                        "kinematics.csv keeps the per-frame estimates")
+                   help="also write kinematics_smoothed.csv: each frame's state smoothed over the N frames around it "
+                        "(odd; default 5; 0: off). kinematics.csv keeps the per-frame estimates")
+    p.add_argument("--smooth-method", choices=["median", "local"], default="median",
+                   help="median: running median of every coordinate (default); local: robust quadratic fit of the "
+                        "pose and wrist over the window, the jaw a 5-frame median (averages more jitter on long noisy "
+                        "videos, rounds fast turns; e.g. --smooth 11 --smooth-method local)")
     p.set_defaults(func=run_track)
     d = sub.add_parser("demo", help="render a short synthetic video with the built-in tool, track it, print errors")
     d.add_argument("--out", default="surgipose_demo")
@@ -66,7 +69,8 @@ def run_track(args):
 
     smooth = getattr(args, "smooth", 0)
     try:
-        smooth_cfg = SmoothConfig(smooth) if smooth else None      # checked before the long run
+        smooth_cfg = (SmoothConfig(smooth, method=getattr(args, "smooth_method", "median"))
+                      if smooth else None)                            # checked before the long run
     except ValueError as e:
         raise SurgiposeError(f"--smooth {smooth}: {e} (0: off)") from None
     cam = load_camera(args.camera)
@@ -141,7 +145,8 @@ def run_demo(args):
     paths = render_video(out / "synth", model, Camera.default(), args.trajectory, n_frames=args.frames, progress=True)
     run_track(argparse.Namespace(video=str(paths["video"]), camera=str(paths["camera"]), masks=str(paths["masks"]),
                                  tool="builtin", out=str(out / "track"), max_frames=None, resume=False,
-                                 no_overlay=False, refine_renderer="mesh", smooth=SMOOTH_FRAMES))
+                                 no_overlay=False, refine_renderer="mesh", smooth=SMOOTH_FRAMES,
+                                 smooth_method="median"))
     try:
         from ..evaluate import evaluate
         from ..table import read_csv
