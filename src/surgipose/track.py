@@ -191,11 +191,12 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
                     alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None)
-                if (waiting and held is not cfg and status == "tracked" and not ran
+                if (cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran
                         and loss > _suspect(cfg, usual)):
                     # a suspect fit while the priors wait: the held fit from the same start, where it
                     # explains the frame better (the free fit wandered along a near tie)
-                    h = _one(renderer, model, camera, m, None, prev, vel, held, False, stage, False, fine, mode,
+                    h = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, held, False, stage,
+                             False, fine, mode,
                              search if consecutive else None, None, no_coarse=True)
                     if h[0] == "tracked" and h[3] < loss:
                         status, T, q, loss, iou, nit, search_new = *h[:5], nit + h[5], h[7]
