@@ -48,16 +48,22 @@ def test_isolated_spikes_are_removed_and_smooth_motion_kept(builtin_tool):
     assert list(s.extras["status"]) == st
 
 
-def test_gaps_and_reinitialisations_split_the_segments(builtin_tool):
-    T, q = _states()
+def _jump_and_gap(T, q):
+    """The states with a re-initialisation at frame 12 that jumps 20 mm and no mask at frame 20."""
     T2 = T.copy()
-    T2[12:, :3, 3] += [0.02, 0.0, 0.0]            # a re-initialisation at 12 jumps 20 mm
+    T2[12:, :3, 3] += [0.02, 0.0, 0.0]
     st = ["reinitialised"] + ["tracked"] * (N - 1)
     st[12] = "reinitialised"
     st[20] = "no_mask"
     T2[20] = np.nan
     q2 = q.copy()
     q2[20] = np.nan
+    return T2, q2, st
+
+
+def test_gaps_and_reinitialisations_split_the_segments(builtin_tool):
+    T, q = _states()
+    T2, q2, st = _jump_and_gap(T, q)
     s = smooth_table(_table(builtin_tool, T2, q2, st), builtin_tool, SmoothConfig(7, method="median"))
     # frames next to the jump are smoothed only with their own side
     np.testing.assert_allclose(s.T_camera_shaft[10:12, :3, 3], T2[10:12, :3, 3], atol=3e-4)
@@ -146,14 +152,7 @@ def test_local_fit_drops_a_bad_frame_from_its_neighbours(builtin_tool):
 
 def test_local_fit_stays_within_its_segment(builtin_tool):
     T, q = _accelerating_states()
-    T2 = T.copy()
-    T2[12:, :3, 3] += [0.02, 0.0, 0.0]            # a re-initialisation at 12 jumps 20 mm
-    st = ["reinitialised"] + ["tracked"] * (N - 1)
-    st[12] = "reinitialised"
-    st[20] = "no_mask"
-    T2[20] = np.nan
-    q2 = q.copy()
-    q2[20] = np.nan
+    T2, q2, st = _jump_and_gap(T, q)
     s = smooth_table(_table(builtin_tool, T2, q2, st), builtin_tool, SmoothConfig(11, method="local"))
     np.testing.assert_allclose(s.T_camera_shaft[8:20, :3, 3], T2[8:20, :3, 3], atol=1e-5)   # each side fitted alone
     assert np.isnan(s.T_camera_tooltip[20]).all() and s.extras["status"][20] == "no_mask"

@@ -114,8 +114,8 @@ def _median(table: KinematicsTable, window: int, same, T, d, joints, rotation: b
     h = window // 2
     src_T, src_d = table.T_camera_shaft, table.dvrk
     valid = table.valid
-    quats = np.full((len(table), 4), np.nan)
     if rotation:
+        quats = np.full((len(table), 4), np.nan)
         quats[valid] = quat_xyzw_from_matrix(src_T[valid, :3, :3])
     for i in np.flatnonzero(valid):
         r = 0

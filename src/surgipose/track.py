@@ -191,18 +191,16 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
                     alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None)
-                if (cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran
-                        and loss > _suspect(cfg, usual)):
+                suspect = _suspect(cfg, usual)
+                if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
                     # explains the frame better (the free fit wandered along a near tie)
                     h = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, held, False, stage,
-                             False, fine, mode,
-                             search if consecutive else None, None, no_coarse=True)
+                             False, fine, mode, search if consecutive else None, None, no_coarse=True)
                     if h[0] == "tracked" and h[3] < loss:
                         status, T, q, loss, iou, nit, search_new = *h[:5], nit + h[5], h[7]
                 # one suspect frame after a good one (a bad mask, most often) is reported as it is and
                 # the coarse search waits for the next; one far worse than that is no state to start from
-                suspect = _suspect(cfg, usual)
                 was_suspect = status == "tracked" and not ran and loss > suspect
                 if T is not None and status in ("tracked", "reinitialised") and not was_suspect:
                     good = (idx, (T, q))
