@@ -24,7 +24,7 @@ from surgipose.table import read_csv
 from surgipose.tool import load_tool
 from surgipose.render.mesh import MeshRenderer
 from surgipose.smooth import SmoothConfig, smooth_table
-from surgipose.track import TrackConfig, track_frames
+from surgipose.track import TrackConfig, track_frames, tracked_information
 from surgipose.videoread import iter_frames
 
 
@@ -45,8 +45,9 @@ def main():
                     help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
     ap.add_argument("--smooth", type=int, default=5,
                     help="also report the smoothed trajectory (smooth.SmoothConfig, this window; 0: off)")
-    ap.add_argument("--smooth-method", default="median", choices=["median", "local"],
-                    help="smoothing method (smooth.SmoothConfig.method): rows '+medN' (running median) or '+smN' (local fit)")
+    ap.add_argument("--smooth-method", default="information", choices=["information", "median", "local"],
+                    help="smoothing method (smooth.SmoothConfig.method): rows '+infN' (median then information-"
+                         "weighted, surgipose track's default), '+medN' (running median) or '+smN' (local fit)")
     ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
                     help="renderer of the refinements: the exact mesh (default) or the search renderer's cones")
     ap.add_argument("--size", default="640x480", help="video size WxH (another camera: a check that nothing is tuned "
@@ -100,9 +101,11 @@ def main():
                 ms_frame = summ["ms_per_frame_median"]
                 runs = [(mk, est)]
                 if a.smooth > 1:
-                    tag = "sm" if a.smooth_method == "local" else "med"
+                    tag = {"local": "sm", "median": "med", "information": "inf"}[a.smooth_method]
+                    info = (tracked_information(fine or renderer, est, cam, lambda i: ms[i], cfg)
+                            if a.smooth_method == "information" else None)
                     runs.append((f"{mk}+{tag}{a.smooth}",
-                                 smooth_table(est, model, SmoothConfig(a.smooth, method=a.smooth_method))))
+                                 smooth_table(est, model, SmoothConfig(a.smooth, method=a.smooth_method), info)))
                 for label, tab in runs:
                     r = evaluate(tab, gt, model=model)
                     row = [traj, label, r["ade_mm"], r["fde_mm"], r["error_z_mean_mm"], r["wrist_pitch_mae_deg"],

@@ -156,3 +156,127 @@ def test_local_fit_stays_within_its_segment(builtin_tool):
     s = smooth_table(_table(builtin_tool, T2, q2, st), builtin_tool, SmoothConfig(11, method="local"))
     np.testing.assert_allclose(s.T_camera_shaft[8:20, :3, 3], T2[8:20, :3, 3], atol=1e-5)   # each side fitted alone
     assert np.isnan(s.T_camera_tooltip[20]).all() and s.extras["status"][20] == "no_mask"
+
+
+# ------------------------------------------------------------------ information-weighted smoothing
+
+def _info(H_diag, n=N):
+    """The same information matrix for every frame, and a constant fit cost (scale 1.5 / 1)."""
+    return np.tile(np.diag(H_diag), (n, 1, 1)), np.ones(n)
+
+
+def test_information_fills_in_what_a_mask_does_not_show_and_keeps_what_it_does(builtin_tool):
+    """Frames whose roll about the camera z axis their masks barely show (weak information there) and
+    whose x position they pin (strong information): the roll noise is filled in from the neighbours
+    (constant-velocity prior) while a sharp kink of the well-seen x motion is kept frame for frame."""
+    T, q = _states()
+    T[16:, 0, 3] += 0.002 * np.arange(1, N - 15)              # x: 2 mm / frame more from frame 16 on (a kink)
+    noise = 0.08 * (-1.0) ** np.arange(N)                     # +-4.6 deg of roll, alternating
+    T2 = T.copy()
+    T2[:, :3, :3] = Rotation.from_rotvec(noise[:, None] * [0.0, 0.0, 1.0]).as_matrix() @ T[:, :3, :3]
+    H = [1e12, 1e12, 1e-3, 1e12, 1e12, 1e12, 1e12, 1e12, 1e12]          # omega_z barely seen
+    st = ["reinitialised"] + ["tracked"] * (N - 1)
+    s = smooth_table(_table(builtin_tool, T2, q, st), builtin_tool, SmoothConfig(method="information"),
+                     information=_info(H))
+    roll_err = lambda X: np.abs(Rotation.from_matrix(X[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2)).as_rotvec()[:, 2])
+    assert roll_err(s.T_camera_shaft)[2:-2].mean() < 0.2 * roll_err(T2)[2:-2].mean()
+    assert np.abs(s.T_camera_shaft[:, :3, 3] - T[:, :3, 3]).max() < 1e-5          # the kink is not rounded
+    assert np.allclose(s.q, q, atol=1e-5)
+    # without the information the same prior rounds the kink (what the information keeps)
+    s0 = smooth_table(_table(builtin_tool, T2, q, st), builtin_tool, SmoothConfig(method="information"),
+                      information=_info([1e-3] * 9))
+    assert np.abs(s0.T_camera_shaft[14:18, 0, 3] - T[14:18, 0, 3]).max() > 2e-4
+    # the tool tip is FK of the smoothed state
+    from surgipose.table import KinematicsTable as KT
+    fk = KT.from_states(builtin_tool, s.frame, s.time_s, s.T_camera_shaft, s.q, {})
+    assert np.allclose(fk.T_camera_tooltip, s.T_camera_tooltip, atol=1e-9)
+
+
+def test_information_scale_follows_the_videos_fit_cost(builtin_tool):
+    """The same information counts for more on a video whose fits cost less (clean masks): its
+    frames move less from their (median-filtered) fits toward the prior's straight line."""
+    T, q = _states()
+    rng = np.random.default_rng(1)
+    T2 = T.copy()
+    T2[:, :3, 3] += rng.normal(0, 5e-4, (N, 3))
+    st = ["reinitialised"] + ["tracked"] * (N - 1)
+    H = np.tile(np.eye(9) * 1e6, (N, 1, 1))
+    med = smooth_table(_table(builtin_tool, T2, q, st), builtin_tool, SmoothConfig(5, method="median"))
+    moved = []
+    for c in (1.0, 1e-3):       # the running median first, then each frame held by its information
+        s = smooth_table(_table(builtin_tool, T2, q, st), builtin_tool, SmoothConfig(5, method="information"),
+                         information=(H, np.full(N, c)))
+        moved.append(np.abs(s.T_camera_shaft[:, :3, 3] - med.T_camera_shaft[:, :3, 3]).mean())
+    assert moved[1] < 0.2 * moved[0]
+
+
+def test_information_smoothing_stays_within_its_segment_and_keeps_the_jaw_median(builtin_tool):
+    T, q = _states()
+    T2, q2 = T.copy(), q.copy()
+    T2[15:, :3, 3] += [0.02, 0.0, 0.0]                   # a 20 mm jump at a re-initialisation
+    q2[8] = q_dvrk_to_model(np.array([0.3 * 8 / 30, 0.2 - 0.1 * 8 / 30, 0.4 + 0.3]))   # one jaw spike
+    st = ["reinitialised"] + ["tracked"] * 14 + ["reinitialised"] + ["tracked"] * (N - 16)
+    st[22] = "no_mask"
+    tab = _table(builtin_tool, T2, q2, st)
+    tab.T_camera_shaft[22] = np.nan
+    tab.q[22] = np.nan
+    tab.T_camera_tooltip[22] = np.nan
+    H, c = _info([1e3] * 9)                              # weak: the prior dominates inside a segment
+    H[22], c[22] = 0.0, np.nan
+    s = smooth_table(tab, builtin_tool, SmoothConfig(method="information"), information=(H, c))
+    assert np.abs(s.T_camera_shaft[[13, 14], 0, 3] - T2[[13, 14], 0, 3]).max() < 2e-4      # not dragged by the jump
+    assert np.abs(s.T_camera_shaft[[15, 16], 0, 3] - T2[[15, 16], 0, 3]).max() < 2e-4
+    assert np.isnan(s.T_camera_shaft[22]).all()
+    truth = _table(builtin_tool, T, q, ["tracked"] * N)
+    assert abs(s.dvrk[8, 2] - truth.dvrk[8, 2]) < 0.02                                       # the jaw: median
+
+
+def test_information_method_needs_matching_information(builtin_tool):
+    T, q = _states()
+    tab = _table(builtin_tool, T, q, ["tracked"] * N)
+    with pytest.raises(ValueError, match="needs each frame's information"):
+        smooth_table(tab, builtin_tool, SmoothConfig(method="information"))
+    with pytest.raises(ValueError, match="do not match the table's 30 rows"):
+        smooth_table(tab, builtin_tool, SmoothConfig(method="information"), information=_info([1.0] * 9, N - 1))
+    with pytest.raises(ValueError, match="accel_position must be > 0"):
+        SmoothConfig(method="information", accel_position=0.0)
+
+
+@pytest.mark.parametrize("kind", ["mesh", "cones"])
+def test_frame_information_is_the_fits_gauss_newton_matrix(builtin_tool, kind):
+    """frame_information on rendered masks: symmetric positive semi-definite, a near-zero cost at the
+    true state and more at a moved one, zero for a frame without a mask; its gradient-free quadratic
+    predicts the cost of a small move (H is the J^T J of that cost)."""
+    import torch
+
+    from surgipose.camera import Camera
+    from surgipose.render.mesh import MeshRenderer
+    from surgipose.smooth import frame_information
+
+    from runs_helpers import smooth_trajectory
+
+    cam = Camera(np.array([[450.0, 0, 159.5], [0, 450.0, 119.5], [0, 0, 1]]), 320, 240)
+    _, T, q = smooth_trajectory(3)
+    mesh = MeshRenderer(builtin_tool)
+    if kind == "mesh":
+        r = mesh
+    else:
+        from surgipose.render.fit import get_primitives
+        from surgipose.render.primitives import PrimitiveRenderer
+
+        r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    masks = {i: mesh.render(torch.tensor(T[i])[None], torch.tensor(q[i])[None], torch.tensor(cam.K),
+                         (240, 320)).alpha[0].numpy() > 0.5 for i in range(2)}
+    tab = KinematicsTable.from_states(builtin_tool, np.arange(3), np.arange(3) / 30.0, T, q, {})
+    H, c = frame_information(r, tab, cam, masks.get)
+    assert H.shape == (3, 9, 9) and np.allclose(H, np.swapaxes(H, 1, 2))
+    assert np.linalg.eigvalsh(H[:2]).min() > -1e-9 * np.abs(H[:2]).max()
+    assert (H[2] == 0).all() and np.isnan(c[2]) and c[0] < 5e-3
+    d = np.zeros(9)
+    d[3] = 3e-4                                            # 0.3 mm across the image
+    T_moved = T.copy()
+    T_moved[0, :3, 3] += d[3:6]
+    moved = KinematicsTable.from_states(builtin_tool, np.arange(3), np.arange(3) / 30.0, T_moved, q, {})
+    _, c_moved = frame_information(r, moved, cam, masks.get)
+    assert c_moved[0] > c[0]
+    assert 0.3 < (c_moved[0] - c[0]) / (d @ H[0] @ d) < 3.0

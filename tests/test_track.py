@@ -454,7 +454,7 @@ def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_to
     sm = read_csv(tmp_path / "o" / "kinematics_smoothed.csv")          # --smooth 5 by default
     assert list(sm.frame) == list(est.frame) and list(sm.extras["status"]) == st
     assert np.isnan(sm.T_camera_tooltip[10:40]).all() and summ["smoothed"]["window_frames"] == 5
-    assert summ["smoothed"]["method"] == "median"
+    assert summ["smoothed"]["method"] == "information"
     tip_s = np.linalg.norm(sm.T_camera_tooltip[41:, :3, 3] - gt.T_camera_tooltip[41:, :3, 3], axis=1) * 1e3
     assert np.median(tip_s) < 3.0
 

@@ -5,7 +5,7 @@ off by 10-15 deg while its neighbours are right.  :func:`smooth_table` replaces 
 state by a robust estimate from the valid states within ``window`` frames around it, in the tool state
 the tracker estimates (``SmoothConfig.method``):
 
-* ``"median"`` (default): every coordinate by the **running median** of ``window`` frames (shaft position
+* ``"median"`` (``SmoothConfig``'s default): every coordinate by the **running median** of ``window`` frames (shaft position
   and dVRK joints per coordinate; the orientation by the per-component median of the window's
   quaternions, signs aligned with the centre frame's, renormalised): an isolated spike does not move a
   median, a real motion of a few frames' length does;
@@ -16,6 +16,25 @@ the tracker estimates (``SmoothConfig.method``):
   acceleration, which a median or a mean lags; the fit averages the jitter of ~``window`` frames.  The
   jaw opens and closes in a few frames (a step a quadratic would round off), so it takes the running
   median of ``jaw_window`` frames instead.
+
+* ``"information"`` (``surgipose track``'s default): the running median of ``window`` frames first (an
+  isolated bad fit is no measurement to weigh), then the whole trajectory at once, each frame weighted
+  by **what its own mask shows**.  A silhouette pins some directions of the state (the shaft's position
+  across the image, its in-plane direction) to a fraction of a millimetre and barely shows others (the
+  roll about the shaft, the inclination against wrist pitch, the depth); a per-frame fit on a noisy mask
+  wanders along those.  Each frame's Gauss-Newton information ``H_i`` (``J^T J`` of its silhouette
+  residuals at the tracked state, :func:`frame_information`), scaled by ``information_scale`` / the
+  video's median fit cost (clean masks weigh more than noisy ones), says how far the frame may move in
+  which direction; a constant-velocity prior (second differences of the shaft pose and model joints over
+  time, standard deviations ``accel_position`` m/s^2, ``accel_rotation`` rad/s^2, ``accel_joints``
+  rad/s^2) joins the frames.  The state minimising ``sum_i d_i^T (k H_i) d_i + sum_i |a_i / sigma|^2``
+  (``d_i``: the departure from the frame's median-filtered fit, in the fit's increments ``[omega, dt,
+  dq]``, rotation ``Exp(omega) R``; ``a_i``: the second difference) is found by Gauss-Newton on the
+  sparse block-banded system (``information_iters`` linearisations).  A direction a frame's mask shows
+  stays at that frame's fit; one it does not show is filled in from the neighbours.  The jaw opening
+  keeps the median's value (it opens and closes in a few frames).  It needs the information
+  (``smooth_table(..., information=...)``; ``surgipose track`` computes it from the masks with
+  :func:`surgipose.track.tracked_information`).
 
 The tool tip is then recomputed from the smoothed state by FK, so the table stays consistent.
 
@@ -31,20 +50,27 @@ models, exact and noisy masks) mean tool-tip rotation error 0.99 -> 0.87 deg, AD
 unchanged, within 5 mm / 5 deg on average unchanged; on a 300-frame noisy dvrk_model video ADE 0.84 ->
 0.67 mm.  But where the motion turns faster than a quadratic over the window follows (the 30-frame demo,
 exact masks) it rounds the turns: ADE 0.53 mm against the median's 0.13 and the raw 0.20 (window 7:
-0.23).  The median therefore stays the default; ``local`` suits long noisy videos of slow motion.
+0.23).  ``local`` suits long noisy videos of slow motion.
+
+Measured (``information`` against the median of 5, same tracked tables): over the 8 noisy 60-frame bench
+rows within 5 mm / 5 deg is at least 0.967 on every row (median: 0.900 on dvrk_model needle pickup, 0.950
+built-in needle pickup); on the 30-frame demo (fast motion, exact masks) ADE 0.18 mm against the
+median's 0.13 (raw 0.20): a prior rounds fast motion a little where a median does not.  The numbers
+are in the README.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .geometry import matrix_from_quat_xyzw, quat_xyzw_from_matrix, rotvec_from_matrix, rotvec_to_matrix
-from .joints import q_dvrk_to_model
+from .joints import q_dvrk_to_model, q_model_to_dvrk
 from .table import KinematicsTable
 
 
-METHODS = ("local", "median")
+METHODS = ("information", "local", "median")
 
 
 @dataclass
@@ -56,6 +82,11 @@ class SmoothConfig:
     tukey_c: float = 4.685     # "local": Tukey biweight cut-off, x the window's robust residual scale
     robust_iters: int = 3      # "local": fits per frame, the first unweighted, each next weighted by the last one's
                                # residuals (1: plain least squares)
+    information_scale: float = 1.5    # "information": a frame's H_i weighs this / the video's median fit cost
+    accel_position: float = 0.9       # "information": prior std of the shaft origin's acceleration (m/s^2)
+    accel_rotation: float = 16.0      # "information": ... of the shaft's angular acceleration (rad/s^2)
+    accel_joints: float = 31.0        # "information": ... of the joints' (wrist pitch, jaws) acceleration (rad/s^2)
+    information_iters: int = 3        # "information": Gauss-Newton linearisations
 
     def __post_init__(self):
         for name in ("window", "jaw_window"):
@@ -67,6 +98,9 @@ class SmoothConfig:
             raise ValueError(f"unknown smoothing method '{self.method}' ({' | '.join(METHODS)})")
         if self.degree < 0:
             raise ValueError(f"smoothing polynomial degree must be >= 0 (got {self.degree})")
+        for name in ("information_scale", "accel_position", "accel_rotation", "accel_joints"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"smoothing {name} must be > 0 (got {getattr(self, name)})")
 
 
 def _segments(table: KinematicsTable) -> np.ndarray:
@@ -82,25 +116,44 @@ def _segments(table: KinematicsTable) -> np.ndarray:
     return seg
 
 
-def smooth_table(table: KinematicsTable, model, cfg: SmoothConfig | None = None) -> KinematicsTable:
+def smooth_table(table: KinematicsTable, model, cfg: SmoothConfig | None = None,
+                 information: tuple | None = None) -> KinematicsTable:
     """The table with every valid frame's state smoothed (module docstring).  Rows are in frame order;
-    extras (status, loss, ...) are kept."""
+    extras (status, loss, ...) are kept.  ``information``: (H (N, 9, 9), cost (N,)) per row, from
+    :func:`frame_information` (method "information" only)."""
     cfg = cfg or SmoothConfig()
     if np.any(np.diff(table.frame) < 0):
         raise ValueError(f"{table.source or 'table'}: rows must be in frame order to be smoothed")
+    if cfg.method == "information":
+        if information is None:
+            raise ValueError("smoothing method 'information' needs each frame's information (frame_information)")
+        H, cost = (np.asarray(a, dtype=float) for a in information)
+        if H.shape != (len(table), 9, 9) or cost.shape != (len(table),):
+            raise ValueError(f"information arrays of shapes {H.shape}, {cost.shape} do not match the "
+                             f"table's {len(table)} rows (expected ({len(table)}, 9, 9), ({len(table)},))")
     valid = table.valid
     seg = _segments(table)
     fr = table.frame.astype(int)
     same = lambda i, j: 0 <= j < len(table) and valid[j] and seg[j] == seg[i] and abs(fr[j] - fr[i]) == abs(j - i)
     T = table.T_camera_shaft.copy()
     d = table.dvrk.copy()
-    if cfg.method == "median":
-        _median(table, cfg.window, same, T, d, range(3), rotation=True)
-    else:
-        _local(table, cfg, same, T, d)
-        _median(table, cfg.jaw_window, same, T, d, [2], rotation=False)
     q = table.q.copy()
-    q[valid] = model.spec.limits.project(q_dvrk_to_model(d[valid]))
+    if cfg.method == "information":
+        # the running median first (an isolated bad fit is no measurement to weigh), then each frame held
+        # where its mask shows the tool; the jaw keeps the median's value
+        _median(table, cfg.window, same, T, d, range(3), rotation=True)
+        q[valid] = q_dvrk_to_model(d[valid])
+        _information(table, cfg, same, T, q, H, cost)
+        d_info = q_model_to_dvrk(q[valid])
+        d[valid, :2] = d_info[:, :2]
+        q[valid] = model.spec.limits.project(q_dvrk_to_model(d[valid]))
+    else:
+        if cfg.method == "median":
+            _median(table, cfg.window, same, T, d, range(3), rotation=True)
+        else:
+            _local(table, cfg, same, T, d)
+            _median(table, cfg.jaw_window, same, T, d, [2], rotation=False)
+        q[valid] = model.spec.limits.project(q_dvrk_to_model(d[valid]))
     out = KinematicsTable.from_states(model, table.frame, table.time_s, T, q, table.extras)
     out.T_camera_tooltip[~valid] = table.T_camera_tooltip[~valid]      # invalid rows: as they were
     out.source = table.source
@@ -169,3 +222,98 @@ def _local(table: KinematicsTable, cfg: SmoothConfig, same, T, d):
         T[i, :3, 3] = x[:3]
         T[i, :3, :3] = Ri @ rotvec_to_matrix(x[3:6])
         d[i, :2] = x[6:8]
+
+
+def frame_information(renderer, table: KinematicsTable, camera, masks, crop_size: int = 128, full_size: int = 64,
+                      sigma_px: float = 0.35, depth_tau: float = 0.5e-3, progress=None):
+    """Each valid row's Gauss-Newton information: ``J^T J`` (9, 9) of the silhouette residuals of its
+    frame's mask at the row's state, in the Levenberg-Marquardt increments ``[omega, dt, dq]`` (rotation
+    ``Exp(omega) R``), over the tracker's two crops (whole mask and distal end, each weighted by 1 /
+    (its valid pixels x 2), as :func:`~surgipose.refine.refine_lm`), and the fit's cost there.
+    ``renderer``: one with a ``gauss_newton`` pass (the tracker's final renderer); ``masks``: frame
+    index -> boolean mask or None (as the tracker read it); ``sigma_px``, ``depth_tau``: the render
+    settings of the fit (:class:`~surgipose.render.base.RenderSettings`).  Rows that are not valid, or whose mask is
+    missing or empty, get H = 0 and cost NaN.  -> (H (N, 9, 9), cost (N,))."""
+    import torch
+
+    from .crop import make_views
+
+    n = len(table)
+    H, cost = np.zeros((n, 9, 9)), np.full(n, np.nan)
+    for i in range(n):
+        if progress is not None:
+            progress.update(1)
+        if not table.valid[i]:
+            continue
+        m = masks(int(table.frame[i]))
+        if m is None or not np.any(m):
+            continue
+        Ks, obs, _ = make_views(camera, np.asarray(m, dtype=bool), None, crop_size, full_size, dtype=torch.float64)
+        c = 0.0
+        for K, o in zip(Ks, obs):
+            v = o.valid.double().numpy() if o.valid is not None else np.ones(tuple(o.mask.shape))
+            w = math.sqrt(1.0 / (max(float(v.sum()), 1.0) * len(Ks)))
+            a, _, ci, _ = renderer.gauss_newton(table.T_camera_shaft[i], table.q[i], K.numpy(), o.mask.numpy(),
+                                                None, v, w, 0.0, True, sigma_px, depth_tau)
+            H[i] += a
+            c += ci
+        cost[i] = c
+    return H, cost
+
+
+def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost):
+    """Information-weighted constant-velocity smoothing (module docstring) of the valid rows with
+    information, into ``T`` and ``q``."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    has = table.valid & np.isfinite(cost) & np.isfinite(H).all(axis=(1, 2))
+    idx = np.flatnonzero(has)
+    if len(idx) < 3:
+        return
+    col = np.full(len(table), -1)
+    col[idx] = np.arange(len(idx))
+    trip = np.array([(i - 1, i, i + 1) for i in idx
+                     if same(i, i - 1) and same(i, i + 1) and has[i - 1] and has[i + 1]], dtype=int).reshape(-1, 3)
+    if not len(trip):
+        return
+    t = table.time_s.astype(float)
+    steps = (t[trip[:, 2]] - t[trip[:, 1]])
+    dt = float(np.median(steps)) if np.all(np.isfinite(steps)) and np.median(steps) > 0 else 1.0 / 30.0
+    # second differences per frame step, weighted by 1 / (acceleration std x dt^2)
+    W = 1.0 / (np.array([cfg.accel_rotation] * 3 + [cfg.accel_position] * 3 + [cfg.accel_joints] * 3) * dt * dt)
+    k = cfg.information_scale / max(float(np.median(cost[idx])), 1e-12)
+    Hk = k * H[idx]
+    # a direction no frame shows (the prior alone leaves it a free straight line) stays put: a ridge far
+    # below each direction's typical information
+    Hk = Hk + np.diag(1e-9 * np.maximum(np.median(np.einsum("kii->ki", Hk), axis=0), 1e-12))
+    m = len(idx)
+    # the block-banded normal matrix: data blocks (full 9x9) + the prior's diagonal blocks c_a c_b W^2
+    ca = np.array([1.0, -2.0, 1.0])
+    ii = (9 * np.arange(m))[:, None, None] + np.arange(9)[None, :, None] + np.zeros((1, 1, 9), int)
+    jj = (9 * np.arange(m))[:, None, None] + np.arange(9)[None, None, :] + np.zeros((1, 9, 1), int)
+    kt = col[trip]                                                      # (P, 3) unknown blocks
+    pr = (9 * kt[:, :, None, None] + np.arange(9)).repeat(3, axis=2)   # (P, 3, 3, 9) rows
+    pc = (9 * kt[:, None, :, None] + np.arange(9)).repeat(3, axis=1)
+    pv = np.broadcast_to((ca[:, None] * ca[None, :])[None, :, :, None] * W ** 2, pr.shape)
+    A = sp.csc_matrix((np.concatenate([Hk.ravel(), pv.ravel()]),
+                       (np.concatenate([ii.ravel(), pr.ravel()]), np.concatenate([jj.ravel(), pc.ravel()]))),
+                       shape=(9 * m, 9 * m))
+    T0, q0 = T[idx].copy(), q[idx].copy()
+    Tc, qc = T0.copy(), q0.copy()
+    for _ in range(max(cfg.information_iters, 1)):
+        e = np.concatenate([rotvec_from_matrix(Tc[:, :3, :3] @ np.swapaxes(T0[:, :3, :3], 1, 2)),
+                            Tc[:, :3, 3] - T0[:, :3, 3], qc - q0], axis=1)
+        b = np.einsum("kij,kj->ki", Hk, e)
+        a, c_, n_ = (col[trip[:, j]] for j in range(3))
+        v1 = rotvec_from_matrix(Tc[c_, :3, :3] @ np.swapaxes(Tc[a, :3, :3], 1, 2))
+        v2 = rotvec_from_matrix(Tc[n_, :3, :3] @ np.swapaxes(Tc[c_, :3, :3], 1, 2))
+        r = np.concatenate([v2 - v1, Tc[n_, :3, 3] - 2 * Tc[c_, :3, 3] + Tc[a, :3, 3],
+                            qc[n_] - 2 * qc[c_] + qc[a]], axis=1) * W ** 2
+        for j, kk in enumerate((a, c_, n_)):
+            np.add.at(b, kk, ca[j] * r)
+        dx = -spsolve(A, b.ravel()).reshape(m, 9)
+        Tc[:, :3, :3] = rotvec_to_matrix(dx[:, :3]) @ Tc[:, :3, :3]
+        Tc[:, :3, 3] += dx[:, 3:6]
+        qc = qc + dx[:, 6:]
+    T[idx], q[idx] = Tc, qc

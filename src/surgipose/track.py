@@ -562,3 +562,23 @@ def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg
              for T, q in cands]          # judged on the distal crop (the wrist and jaws: where they differ)
     T, q = cands[int(np.argmin(costs))]
     return T, q, (S1, qs1)
+
+
+def tracked_information(renderer, table, camera: Camera, masks, cfg: TrackConfig | None = None, progress=None):
+    """Each row's Gauss-Newton information for the ``"information"`` smoother
+    (:func:`surgipose.smooth.frame_information`), with the masks prepared as the tracker prepared them
+    (small holes filled; a mask under ``cfg.min_mask_px`` is none) and its crops and edge sharpness.
+    ``renderer``: the tracker's final one (``fine`` where it had one).  -> (H (N, 9, 9), cost (N,))."""
+    from .smooth import frame_information
+
+    cfg = cfg or TrackConfig()
+
+    def mask_of(i):
+        m = masks(i)
+        if m is not None and cfg.fill_holes > 0:
+            m = fill_small_holes(m, cfg.fill_holes)
+        return None if m is None or m.sum() < cfg.min_mask_px else m
+
+    return frame_information(renderer, table, camera, mask_of, cfg.crop_size, cfg.full_size,
+                             cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau, progress=progress)
+

@@ -9,7 +9,14 @@ import time
 from pathlib import Path
 
 
-SMOOTH_FRAMES = 5       # default window of kinematics_smoothed.csv (smooth.SmoothConfig: running median)
+SMOOTH_FRAMES = 5       # default window of kinematics_smoothed.csv (smooth.SmoothConfig)
+SMOOTH_METHODS = ["information", "median", "local"]
+SMOOTH_METHOD = "information"
+SMOOTH_HELP = ("information (default): the running median of --smooth N frames, then the whole trajectory at once, "
+               "each frame held where its mask shows the tool and filled in from its neighbours where it does not "
+               "(a constant-velocity prior; the jaw keeps the median); median: the running median of every "
+               "coordinate alone; local: robust quadratic fit of the pose and wrist over the N frames, the jaw a "
+               "5-frame median (rounds fast turns; e.g. --smooth 11 --smooth-method local)")
 
 
 def register(sub):
@@ -28,15 +35,13 @@ def register(sub):
     p.add_argument("--smooth", type=int, default=SMOOTH_FRAMES, metavar="N",
                    help="also write kinematics_smoothed.csv: each frame's state smoothed over the N frames around it "
                         "(odd; default 5; 0: off). kinematics.csv keeps the per-frame estimates")
-    p.add_argument("--smooth-method", choices=["median", "local"], default="median",
-                   help="median: running median of every coordinate (default); local: robust quadratic fit of the "
-                        "pose and wrist over the window, the jaw a 5-frame median (averages more jitter on long noisy "
-                        "videos, rounds fast turns; e.g. --smooth 11 --smooth-method local)")
+    p.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=SMOOTH_METHOD, help=SMOOTH_HELP)
     p.set_defaults(func=run_track)
     d = sub.add_parser("demo", help="render a short synthetic video with the built-in tool, track it, print errors")
     d.add_argument("--out", default="surgipose_demo")
     d.add_argument("--frames", type=int, default=30)
     d.add_argument("--trajectory", default="tissue_lift")
+    d.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=SMOOTH_METHOD, help=SMOOTH_HELP)
     d.set_defaults(func=run_demo)
 
 
@@ -69,7 +74,7 @@ def run_track(args):
 
     smooth = getattr(args, "smooth", 0)
     try:
-        smooth_cfg = (SmoothConfig(smooth, method=getattr(args, "smooth_method", "median"))
+        smooth_cfg = (SmoothConfig(smooth, method=getattr(args, "smooth_method", SMOOTH_METHOD))
                       if smooth else None)                            # checked before the long run
     except ValueError as e:
         raise SurgiposeError(f"--smooth {smooth}: {e} (0: off)") from None
@@ -117,7 +122,17 @@ def run_track(args):
     if smooth_cfg is not None and smooth_cfg.window > 1:
         from ..smooth import smooth_table
 
-        smooth_table(table, model, smooth_cfg).write_csv(out / "kinematics_smoothed.csv")
+        information = None
+        if smooth_cfg.method == "information":
+            from ..track import tracked_information
+
+            t1 = time.perf_counter()
+            bar = tqdm(total=len(table), unit="frame", desc="information")
+            information = tracked_information(fine or renderer, table, cam.undistorted(),
+                                              lambda i: _undistorted_mask(cam, masks[i]), cfg, progress=bar)
+            bar.close()
+            summary["seconds_information"] = time.perf_counter() - t1
+        smooth_table(table, model, smooth_cfg, information).write_csv(out / "kinematics_smoothed.csv")
         summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth,
                                "method": smooth_cfg.method, "jaw_window_frames": smooth_cfg.jaw_window}
     write_trajectory_plot(table, out / "trajectory.png")
@@ -146,7 +161,7 @@ def run_demo(args):
     run_track(argparse.Namespace(video=str(paths["video"]), camera=str(paths["camera"]), masks=str(paths["masks"]),
                                  tool="builtin", out=str(out / "track"), max_frames=None, resume=False,
                                  no_overlay=False, refine_renderer="mesh", smooth=SMOOTH_FRAMES,
-                                 smooth_method="median"))
+                                 smooth_method=getattr(args, "smooth_method", SMOOTH_METHOD)))
     try:
         from ..evaluate import evaluate
         from ..table import read_csv
