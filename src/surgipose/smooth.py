@@ -232,8 +232,8 @@ def frame_information(renderer, table: KinematicsTable, camera, masks, crop_size
     (its valid pixels x 2), as :func:`~surgipose.refine.refine_lm`), and the fit's cost there.
     ``renderer``: one with a ``gauss_newton`` pass (the tracker's final renderer); ``masks``: frame
     index -> boolean mask or None (as the tracker read it); ``sigma_px``, ``depth_tau``: the render
-    settings of the fit (:class:`~surgipose.render.base.RenderSettings`).  Rows that are not valid, or whose mask is
-    missing or empty, get H = 0 and cost NaN.  -> (H (N, 9, 9), cost (N,))."""
+    settings of the fit (:class:`~surgipose.render.base.RenderSettings`).  Rows that are not valid, or
+    whose mask is missing or empty, get H = 0 and cost NaN.  -> (H (N, 9, 9), cost (N,))."""
     import torch
 
     from .crop import make_views
