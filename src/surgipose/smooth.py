@@ -54,9 +54,9 @@ exact masks) it rounds the turns: ADE 0.53 mm against the median's 0.13 and the 
 
 Measured (``information`` against the median of 5, same tracked tables): over the 8 noisy 60-frame bench
 rows within 5 mm / 5 deg is at least 0.967 on every row (median: 0.900 on dvrk_model needle pickup, 0.950
-built-in needle pickup); on the 30-frame demo (fast motion, exact masks) ADE 0.18 mm against the
-median's 0.13 (raw 0.20): a prior rounds fast motion a little where a median does not.  The numbers
-are in the README.
+built-in needle pickup) and ADE 0.73-1.01 mm (median 0.81-1.10); on the 30-frame demo (fast motion, exact
+masks) ADE 0.16 mm against the median's 0.13 (raw 0.20): a prior rounds fast motion a little where a
+median does not.  The numbers are in the README.
 """
 from __future__ import annotations
 
@@ -83,7 +83,7 @@ class SmoothConfig:
     robust_iters: int = 3      # "local": fits per frame, the first unweighted, each next weighted by the last one's
                                # residuals (1: plain least squares)
     information_scale: float = 1.5    # "information": a frame's H_i weighs this / the video's median fit cost
-    accel_position: float = 0.9       # "information": prior std of the shaft origin's acceleration (m/s^2)
+    accel_position: float = 2.0       # "information": prior std of the shaft origin's acceleration (m/s^2)
     accel_rotation: float = 16.0      # "information": ... of the shaft's angular acceleration (rad/s^2)
     accel_joints: float = 31.0        # "information": ... of the joints' (wrist pitch, jaws) acceleration (rad/s^2)
     information_iters: int = 3        # "information": Gauss-Newton linearisations
