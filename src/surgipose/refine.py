@@ -301,6 +301,14 @@ def _residuals(out, obs: Observation, cfg: LMConfig) -> torch.Tensor:
     return torch.cat(res, 1)
 
 
+def valid_pixels(o: Observation) -> tuple[np.ndarray, float]:
+    """An observation's validity as a float64 array (all ones without one) and its pixel count (at
+    least 1): the Levenberg-Marquardt silhouette cost is the squared residual summed over the valid
+    pixels / that count (/ the number of crops)."""
+    v = o.valid.double().numpy() if o.valid is not None else np.ones(tuple(o.mask.shape))
+    return v, max(float(v.sum()), 1.0)
+
+
 def _terms_np(alphas, prep) -> dict:
     """:func:`loss_terms`' silhouette terms (silhouette, mask_mse; averaged over the crops) in numpy,
     from renders ``alphas`` and the analytic path's prepared views (mask, validity: float64)."""
@@ -343,8 +351,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
         # numpy float64 throughout (no per-iteration tensor conversions)
         prep = []
         for k, o in views:
-            v = o.valid.double().numpy() if o.valid is not None else np.ones(tuple(o.mask.shape))
-            npx = max(float(v.sum()), 1.0)
+            v, npx = valid_pixels(o)
             use_rgb = cfg.w_rgb > 0 and o.rgb is not None
             prep.append((k.numpy(), o.mask.numpy(), (o.rgb * o.mask[..., None]).numpy() if use_rgb else None, v,
                          math.sqrt(cfg.w_sil / (npx * nv)), math.sqrt(cfg.w_rgb / (3 * npx * nv)) if use_rgb else 0.0))
@@ -466,8 +473,7 @@ def refine_lm_batch(renderer, model, K, obs, T0, q0, cfg: LMConfig | None = None
     cfg = cfg or LMConfig()
     views = []
     for k, o in _views(K, obs, torch.float64, "cpu"):
-        v = o.valid.double().numpy() if o.valid is not None else np.ones(tuple(o.mask.shape))
-        views.append((k.numpy().reshape(3, 3), o.mask.double().numpy(), v, max(float(v.sum()), 1.0)))
+        views.append((k.numpy().reshape(3, 3), o.mask.double().numpy(), *valid_pixels(o)))
     nv = len(views)
     lim = fit_limits(model, cfg)
     T = np.array(T0, dtype=np.float64).reshape(-1, 4, 4)

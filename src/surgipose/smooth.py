@@ -5,8 +5,8 @@ off by 10-15 deg while its neighbours are right.  :func:`smooth_table` replaces 
 state by a robust estimate from the valid states within ``window`` frames around it, in the tool state
 the tracker estimates (``SmoothConfig.method``):
 
-* ``"median"`` (``SmoothConfig``'s default): every coordinate by the **running median** of ``window`` frames (shaft position
-  and dVRK joints per coordinate; the orientation by the per-component median of the window's
+* ``"median"`` (``SmoothConfig``'s default): every coordinate by the **running median** of ``window``
+  frames (shaft position and dVRK joints per coordinate; the orientation by the per-component median of the window's
   quaternions, signs aligned with the centre frame's, renormalised): an isolated spike does not move a
   median, a real motion of a few frames' length does;
 * ``"local"``: the shaft pose and the wrist pitch and yaw by a **robust local quadratic fit**
@@ -76,7 +76,9 @@ METHODS = ("information", "local", "median")
 @dataclass
 class SmoothConfig:
     window: int = 5            # frames (odd): window // 2 frames on each side
-    method: str = "median"     # "median" (running median) or "local" (robust local quadratic; jaw by median): module docstring
+    method: str = "median"     # "median" (running median), "local" (robust local quadratic; jaw by median) or
+                               # "information" (median, then information-weighted; needs the information):
+                               # module docstring
     jaw_window: int = 5        # "local": the jaw's running-median window (odd)
     degree: int = 2            # "local": degree of the polynomial in time
     tukey_c: float = 4.685     # "local": Tukey biweight cut-off, x the window's robust residual scale
@@ -237,6 +239,7 @@ def frame_information(renderer, table: KinematicsTable, camera, masks, crop_size
     import torch
 
     from .crop import make_views
+    from .refine import valid_pixels
 
     n = len(table)
     H, cost = np.zeros((n, 9, 9)), np.full(n, np.nan)
@@ -251,10 +254,10 @@ def frame_information(renderer, table: KinematicsTable, camera, masks, crop_size
         Ks, obs, _ = make_views(camera, np.asarray(m, dtype=bool), None, crop_size, full_size, dtype=torch.float64)
         c = 0.0
         for K, o in zip(Ks, obs):
-            v = o.valid.double().numpy() if o.valid is not None else np.ones(tuple(o.mask.shape))
-            w = math.sqrt(1.0 / (max(float(v.sum()), 1.0) * len(Ks)))
+            v, npx = valid_pixels(o)
             a, _, ci, _ = renderer.gauss_newton(table.T_camera_shaft[i], table.q[i], K.numpy(), o.mask.numpy(),
-                                                None, v, w, 0.0, True, sigma_px, depth_tau)
+                                                None, v, math.sqrt(1.0 / (npx * len(Ks))), 0.0, True,
+                                                sigma_px, depth_tau)
             H[i] += a
             c += ci
         cost[i] = c
@@ -290,8 +293,9 @@ def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost)
     m = len(idx)
     # the block-banded normal matrix: data blocks (full 9x9) + the prior's diagonal blocks c_a c_b W^2
     ca = np.array([1.0, -2.0, 1.0])
-    ii = (9 * np.arange(m))[:, None, None] + np.arange(9)[None, :, None] + np.zeros((1, 1, 9), int)
-    jj = (9 * np.arange(m))[:, None, None] + np.arange(9)[None, None, :] + np.zeros((1, 9, 1), int)
+    blk = 9 * np.arange(m)[:, None, None]
+    ii = np.broadcast_to(blk + np.arange(9)[:, None], (m, 9, 9))       # block k's row / column indices
+    jj = np.broadcast_to(blk + np.arange(9), (m, 9, 9))
     kt = col[trip]                                                      # (P, 3) unknown blocks
     pr = (9 * kt[:, :, None, None] + np.arange(9)).repeat(3, axis=2)   # (P, 3, 3, 9) rows
     pc = (9 * kt[:, None, :, None] + np.arange(9)).repeat(3, axis=1)

@@ -164,12 +164,10 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             if idx in done:
                 continue
             t0 = time.perf_counter()
-            m = masks(idx)
-            if m is not None and cfg.fill_holes > 0:
-                m = fill_small_holes(m, cfg.fill_holes)
+            m = usable_mask(masks(idx), cfg)
             stage["mask"] += time.perf_counter() - t0
             row = {"frame": idx, "time_s": t_s}
-            if m is None or m.sum() < cfg.min_mask_px:
+            if m is None:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
                 vel = search = None
                 was_suspect = False
@@ -564,6 +562,14 @@ def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg
     return T, q, (S1, qs1)
 
 
+def usable_mask(m, cfg: TrackConfig):
+    """A frame's mask as the tracker fits it: small enclosed holes filled (``cfg.fill_holes``); None
+    where there is none or it has fewer than ``cfg.min_mask_px`` pixels (the frame is "no_mask")."""
+    if m is not None and cfg.fill_holes > 0:
+        m = fill_small_holes(m, cfg.fill_holes)
+    return None if m is None or m.sum() < cfg.min_mask_px else m
+
+
 def tracked_information(renderer, table, camera: Camera, masks, cfg: TrackConfig | None = None, progress=None):
     """Each row's Gauss-Newton information for the ``"information"`` smoother
     (:func:`surgipose.smooth.frame_information`), with the masks prepared as the tracker prepared them
@@ -572,13 +578,7 @@ def tracked_information(renderer, table, camera: Camera, masks, cfg: TrackConfig
     from .smooth import frame_information
 
     cfg = cfg or TrackConfig()
-
-    def mask_of(i):
-        m = masks(i)
-        if m is not None and cfg.fill_holes > 0:
-            m = fill_small_holes(m, cfg.fill_holes)
-        return None if m is None or m.sum() < cfg.min_mask_px else m
-
-    return frame_information(renderer, table, camera, mask_of, cfg.crop_size, cfg.full_size,
-                             cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau, progress=progress)
+    return frame_information(renderer, table, camera, lambda i: usable_mask(masks(i), cfg), cfg.crop_size,
+                             cfg.full_size, cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau,
+                             progress=progress)
 
