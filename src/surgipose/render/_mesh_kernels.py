@@ -136,10 +136,10 @@ def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zb
                     fbuf[y, x] = f
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, parallel=True)
 def coverage(buf, H, W, S, out):
     inv = 1.0 / (S * S)
-    for y in range(H):
+    for y in nb.prange(H):
         for x in range(W):
             c = 0
             for j in range(S):

@@ -473,8 +473,11 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
                         coef[1 + c, 0] = w_rgb * v * (pe * Qs[c] + alpha * diff * E[i]) * dal
                         coef[1 + c, 1] = w_rgb * v * alpha * diff * dw_dz
                         coef[1 + c, 2] = w_rgb * v * alpha * (al[i] * E[i] / S) * color[i, c]
-                # d (e, z, shade) / d (A_i, B_i), contracted with M_i -> G (3 x 9)
-                for bas in range(3):
+                if not use_rgb and coef[0, 0] == 0.0:
+                    continue                          # a saturated pixel: no derivative
+                # d (e, z, shade) / d (A_i, B_i), contracted with M_i -> G (3 x 9); the silhouette
+                # alone needs only d e
+                for bas in range(3 if use_rgb else 1):
                     g_t, g_dist2, g_r = _scalar_grads(1.0 if bas == 0 else 0.0, 1.0 if bas == 1 else 0.0,
                                                       1.0 if bas == 2 else 0.0, st, i, f)
                     g6 = _geom_grad(g_t, g_dist2, g_r, st, i, A, Bv, RA, RB, bi, dx, dy, dz)
@@ -483,9 +486,13 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
                         for m in range(6):
                             acc += g6[m] * M[bi, i, m, c]
                         G[bas, c] = acc
-                for o in range(nres):
+                if use_rgb:
+                    for o in range(nres):
+                        for c in range(9):
+                            Jr[o, c] += coef[o, 0] * G[0, c] + coef[o, 1] * G[1, c] + coef[o, 2] * G[2, c]
+                else:
                     for c in range(9):
-                        Jr[o, c] += coef[o, 0] * G[0, c] + coef[o, 1] * G[1, c] + coef[o, 2] * G[2, c]
+                        Jr[0, c] += coef[0, 0] * G[0, c]
             for o in range(nres):
                 for c in range(9):
                     jtr[c] += Jr[o, c] * res[o]
