@@ -412,3 +412,32 @@ def test_batched_lm_refines_each_hypothesis_on_its_own(tool):
     T1, q1, c1 = refine_lm_batch(r, tool, Ks, obs, T0[1:2], q0[1:2], cfg)
     np.testing.assert_allclose(T1[0], T[1], atol=1e-9)
     np.testing.assert_allclose(c1[0], cost[1], rtol=1e-9)
+
+
+def test_silhouette_batch_path_and_tail_cut(tool):
+    """Silhouette-only renders of many states (the coarse scoring: a kernel parallel over the batch)
+    equal one state at a time; ``RenderSettings.tail`` drops only coverage below it, and is refused
+    with colour outputs or a gradient."""
+    from surgipose.render.base import RenderSettings
+
+    r = PrimitiveRenderer(tool, get_primitives(tool), "numba")
+    T, q, K = _views(tool, 20, 40, seed=8)
+    P = len(r._posed_consts()[2])
+    for tail in (0.0, 1e-3):
+        st = RenderSettings(want_rgb=False, want_parts=False, want_depth=False, tail=tail)
+        batch = r.render(T, q, K, (40, 40), st).alpha              # 20 states: the batch-parallel kernel
+        for b in (0, 7, 19):
+            one = r.render(T[b:b + 1], q[b:b + 1], K[b:b + 1], (40, 40), st).alpha[0]   # the row-parallel one
+            np.testing.assert_array_equal(batch[b].numpy(), one.numpy())
+        if tail == 0.0:
+            full = batch
+    d = (batch - full).abs()
+    assert 0.0 < float(d.max()) <= P * 1e-3            # each primitive's dropped tail is below 1e-3
+    assert float(((full > 0.5) != (batch > 0.5)).float().mean()) < 1e-3     # the same hard silhouettes
+    with pytest.raises(ValueError, match="silhouette alone"):
+        r.render(T[:2], q[:2], K[:2], (40, 40), RenderSettings(want_parts=False, want_depth=False, tail=1e-3))
+    Tg = T[:2].clone().requires_grad_()
+    a = r.render(Tg, q[:2], K[:2], (40, 40), RenderSettings(want_rgb=False, want_parts=False, want_depth=False,
+                                                               tail=1e-3)).alpha
+    with pytest.raises(ValueError, match="no gradient"):
+        a.sum().backward()

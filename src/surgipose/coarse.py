@@ -38,6 +38,8 @@ from .render.base import RenderSettings
 class CoarseConfig:
     mode: str = "fast"                 # fast | paper
     score_size: int = 48
+    score_tail: float = 1e-3           # the hypotheses' soft edges drawn down to this coverage (0: all; 1e-3
+                                       # scores 12,600 hypotheses in ~half the time and ranks them alike)
     score_rgb: bool = False            # rank hypotheses by silhouette + colour (SSIM: slow) or silhouette only
     joint_size: int = 64               # distal crop on which the wrist / jaw grid is scored
     refine_size: int = 128
@@ -272,10 +274,12 @@ def paper_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig)
     return np.array(Ts), np.array(qs)
 
 
-def score(renderer, obs, K, T, q, weights: LossWeights, chunk: int = 512) -> torch.Tensor:
-    """Forward-only pixel-averaged loss of each hypothesis (B,)."""
+def score(renderer, obs, K, T, q, weights: LossWeights, chunk: int = 512, tail: float = 0.0) -> torch.Tensor:
+    """Forward-only pixel-averaged loss of each hypothesis (B,); ``tail``: soft-edge coverage below it
+    is not drawn (:class:`~surgipose.render.base.RenderSettings`; silhouette scores only)."""
     out = []
-    st = RenderSettings(want_depth=False, want_parts=False, want_rgb=obs.rgb is not None and weights.rgb > 0)
+    rgb = obs.rgb is not None and weights.rgb > 0
+    st = RenderSettings(want_depth=False, want_parts=False, want_rgb=rgb, tail=0.0 if rgb else tail)
     with torch.no_grad():
         for i in range(0, len(T), chunk):
             r = renderer.render(T[i:i + chunk], q[i:i + chunk], K, tuple(obs.mask.shape), st)
@@ -339,7 +343,8 @@ def _coarse_once(renderer, model, camera, mask, image, cfg: CoarseConfig, fine, 
         img_s = image if cfg.score_rgb else None
         obs, K, _ = make_observation(camera, mask, img_s, wins[0] if cfg.score_window == "full" else win,
                                      cfg.score_size, dtype)
-        scores = score(renderer, obs, K, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), sw).numpy()
+        scores = score(renderer, obs, K, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), sw,
+                       tail=cfg.score_tail).numpy()
         refined = []
         if cfg.batch_n > 0 and getattr(renderer, "has_gauss_newton", False):
             # batched Levenberg-Marquardt on the best few of every shaft-direction / depth cell: a

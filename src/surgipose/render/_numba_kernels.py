@@ -179,8 +179,9 @@ def _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
 
 
 @nb.njit(cache=True, inline="always")
-def _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma):
-    """Silhouette coverage only (the scoring path: no depth, occlusion or shading)."""
+def _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, cut):
+    """Silhouette coverage only (the scoring path: no depth, occlusion or shading); a primitive whose
+    edge is more than ``cut`` sigma away is dropped."""
     prod = 1.0
     for k in range(na):
         i = act[k]
@@ -189,7 +190,7 @@ def _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma):
         _, _, _, _, _, t, _, dist, r = _prim(dx, dy, dz, ax, ay, az, ux, uy, uz, RA[bi, i], RB[bi, i], f, sigma)
         if t > 1e-6:
             e = (r - dist) * f / t
-            if e > -CUT * sigma:
+            if e > -cut * sigma:
                 prod *= 1.0 - 1.0 / (1.0 + math.exp(-e / sigma))
     return 1.0 - prod
 
@@ -225,7 +226,7 @@ def _shade_sum(al, E, S, sh, color, act, na):
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
 def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o, parts_o, rgb_o, depth_o,
-             want_parts, want_rgb, want_depth):
+             want_parts, want_rgb, want_depth, cut):
     nB, P = A.shape[0], A.shape[1]
     for job in nb.prange(nB * H):
         bi = job // H
@@ -239,7 +240,7 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
                 continue
             dx, dy, dz = _ray(Kinv, bi, x, y)
             if not (want_parts or want_rgb or want_depth):
-                alpha_o[bi, y, x] = _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma)
+                alpha_o[bi, y, x] = _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, cut)
                 continue
             alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
             if na == 0:
@@ -260,6 +261,26 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
                 rgb_o[bi, y, x, 2] = alpha * c2
             if want_depth:
                 depth_o[bi, y, x] = dep * dz
+
+
+@nb.njit(cache=True, parallel=True, fastmath=False)
+def _forward_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, alpha_o):
+    """The silhouette alone of many states (the coarse scoring): :func:`_forward`'s alpha, parallel
+    over the batch, with one set of row scratch per state instead of per row."""
+    nB, P = A.shape[0], A.shape[1]
+    for bi in nb.prange(nB):
+        f = F[bi]
+        act = np.zeros(P, dtype=np.int64)
+        lo = np.zeros(P, dtype=np.int64)
+        hi = np.zeros(P, dtype=np.int64)
+        for y in range(H):
+            xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
+            for x in range(xmin, xmax + 1):
+                na = _active(lo, hi, x, act)
+                if na == 0:
+                    continue
+                dx, dy, dz = _ray(Kinv, bi, x, y)
+                alpha_o[bi, y, x] = _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, cut)
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
@@ -506,12 +527,12 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
         cost_o[bi, y] = cost
 
 
-def _footprints(A, Bv, RA, RB, K, H, W, sigma):
+def _footprints(A, Bv, RA, RB, K, H, W, sigma, margin=None):
     """Conservative image footprint per (batch, primitive): the projected segment end points
     (u0, v0, u1, v1), a radius R (pixels) and a flag 'full' (cover the whole image: primitive near
     or behind the camera, or not finite).  A perspective round cone lies inside the 2-D stadium of
     radius R around its projected axis: R is the largest projected sphere radius, widened for
-    off-axis ellipse elongation (|p|^2 / z^2), plus 10 sigma + 2 px."""
+    off-axis ellipse elongation (|p|^2 / z^2), plus ``margin`` px (default 10 sigma + 2 px)."""
     r = np.maximum(RA, RB)
     za, zb = A[..., 2], Bv[..., 2]
     zmin = np.minimum(za, zb)
@@ -525,31 +546,48 @@ def _footprints(A, Bv, RA, RB, K, H, W, sigma):
         fp[..., 2] = fx * Bv[..., 0] / zb + skew * Bv[..., 1] / zb + cx
         fp[..., 3] = fy * Bv[..., 1] / zb + cy
         elong = np.maximum((A * A).sum(-1) / za**2, (Bv * Bv).sum(-1) / zb**2)
-        fp[..., 4] = np.maximum(fx, fy) * r / np.maximum(zmin - r, 1e-9) * elong + 10.0 * sigma + 2.0
+        fp[..., 4] = np.maximum(fx, fy) * r / np.maximum(zmin - r, 1e-9) * elong + (10.0 * sigma + 2.0 if margin is None else margin)
     full = ~ok | ~np.isfinite(fp[..., :5]).all(-1) | (np.abs(fp[..., :4]) > 1e6).any(-1)
     fp[full, :5] = 0.0
     fp[..., 5] = full
     return fp
 
 
-def _run_forward(A, Bv, RA, RB, Kn, F, col, prt, H, W, sigma, tau, want_parts, want_rgb, want_depth):
+def tail_cut(sigma: float, tail: float):
+    """-> (cut in sigma, footprint margin in px or None) of a render that drops soft-edge coverage
+    below ``tail`` (0: the full tail, see :class:`~surgipose.render.base.RenderSettings`)."""
+    if tail <= 0.0:
+        return CUT, None
+    k = min(CUT, math.log((1.0 - tail) / tail))
+    return k, min(10.0 * sigma + 2.0, k * sigma + 1.0)
+
+
+def _run_forward(A, Bv, RA, RB, Kn, F, col, prt, H, W, sigma, tau, want_parts, want_rgb, want_depth, tail=0.0):
     """Kernel forward with outputs allocated only where wanted; returns the arrays and the kernel
-    state the backward needs."""
+    state the backward needs.  ``tail`` > 0 (silhouette alone, no backward): coverage below it dropped."""
     nB = A.shape[0]
     Kinv = np.linalg.inv(Kn)
-    fp = _footprints(A, Bv, RA, RB, Kn, H, W, sigma)
+    if tail > 0.0 and (want_parts or want_rgb or want_depth):
+        raise ValueError("a render with a tail cut gives the silhouette alone (want_parts/rgb/depth must be off)")
+    cut, margin = tail_cut(sigma, tail)
+    fp = _footprints(A, Bv, RA, RB, Kn, H, W, sigma, margin)
     alpha = np.zeros((nB, H, W))
     parts = np.zeros((nB, N_PARTS, H, W)) if want_parts else np.zeros((1, 1, 1, 1))
     rgb = np.zeros((nB, H, W, 3)) if want_rgb else np.zeros((1, 1, 1, 1))
     depth = np.zeros((nB, H, W)) if want_depth else np.zeros((1, 1, 1))
-    _forward(A, Bv, RA, RB, Kinv, F, col, prt, fp, H, W, float(sigma), float(tau), alpha, parts, rgb, depth,
-             bool(want_parts), bool(want_rgb), bool(want_depth))
+    if not (want_parts or want_rgb or want_depth) and nB >= 16:
+        _forward_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, float(sigma), float(cut), alpha)
+    else:
+        _forward(A, Bv, RA, RB, Kinv, F, col, prt, fp, H, W, float(sigma), float(tau), alpha, parts, rgb, depth,
+                 bool(want_parts), bool(want_rgb), bool(want_depth), float(cut))
     return (alpha, parts if want_parts else None, rgb if want_rgb else None, depth if want_depth else None), \
-        (A, Bv, RA, RB, Kinv, F, col, prt, fp, H, W, float(sigma), float(tau))
+        (A, Bv, RA, RB, Kinv, F, col, prt, fp, H, W, float(sigma), float(tau), tail)
 
 
 def _run_backward(state, gAl, gPa, gRgb, gDe):
-    A, Bv, RA, RB, Kinv, Fn, col, prt, fp, H, W, sigma, tau = state
+    A, Bv, RA, RB, Kinv, Fn, col, prt, fp, H, W, sigma, tau, tail = state
+    if tail > 0.0:
+        raise ValueError("a render with a tail cut (RenderSettings.tail) has no gradient")
     nB, P = A.shape[:2]
     z = lambda g, shape: np.zeros(shape) if g is None else np.ascontiguousarray(g.detach().double().numpy())
     gA = np.zeros((nB, H, P, 3))
@@ -567,7 +605,7 @@ class PosedRenderFn(torch.autograd.Function):
     real-time path has no per-link torch graph.  ``consts``: see :meth:`PrimitiveRenderer._posed_consts`."""
 
     @staticmethod
-    def forward(ctx, T, q, K, consts, H, W, sigma, tau, want_parts, want_rgb, want_depth):
+    def forward(ctx, T, q, K, consts, H, W, sigma, tau, want_parts, want_rgb, want_depth, tail=0.0):
         model, links, li, a_l, b_l, RA, RB, col, prt = consts
         Tn = T.detach().double().numpy()
         qn = q.detach().double().numpy()
@@ -583,7 +621,7 @@ class PosedRenderFn(torch.autograd.Function):
         F = 0.5 * (Kn[:, 0, 0] + Kn[:, 1, 1])
         outs, state = _run_forward(A, Bv, np.broadcast_to(RA, (nB, len(RA))).copy(),
                                    np.broadcast_to(RB, (nB, len(RB))).copy(), Kn, F, col, prt, H, W, sigma, tau,
-                                   want_parts, want_rgb, want_depth)
+                                   want_parts, want_rgb, want_depth, tail)
         ctx.state = state
         ctx.geo = (R, a_s, b_s, screws, li)
         ctx.dtype = T.dtype
@@ -598,7 +636,7 @@ class PosedRenderFn(torch.autograd.Function):
         gT, gq = ToolModel.point_grads_to_state(R, np.concatenate([a_s, b_s], 1), np.concatenate([gA, gB], 1),
                                                 screws, np.concatenate([li, li]))
         t = lambda x: torch.from_numpy(x).to(ctx.dtype)
-        return t(gT), t(gq), None, None, None, None, None, None, None, None, None
+        return t(gT), t(gq), None, None, None, None, None, None, None, None, None, None
 
 
 class _RenderFn(torch.autograd.Function):

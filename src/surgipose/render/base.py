@@ -16,6 +16,9 @@ class RenderSettings:
     want_rgb: bool = True
     want_parts: bool = True
     want_depth: bool = True
+    tail: float = 0.0                # soft-edge coverage below this is dropped (0: all of it, to the kernels' own
+                                     # cut); > 0: silhouette only and no gradient (the numba round-cone kernels; the
+                                     # coarse search scores with 1e-3: far smaller footprints), ignored elsewhere
 
 
 @dataclass

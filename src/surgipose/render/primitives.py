@@ -116,7 +116,8 @@ class PrimitiveRenderer:
 
             alpha, parts, rgb, depth = PosedRenderFn.apply(T_camera_shaft.contiguous(), q.contiguous(), K,
                                                            self._posed_consts(), int(H), int(W), s.sigma_px,
-                                                           s.depth_tau, s.want_parts, s.want_rgb, s.want_depth)
+                                                           s.depth_tau, s.want_parts, s.want_rgb, s.want_depth,
+                                                           float(s.tail))
         else:
             a, b, ra, rb = self.primitives_camera(T_camera_shaft, q)
             c = self._consts(dtype, device)
