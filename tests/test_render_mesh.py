@@ -267,6 +267,19 @@ def test_cached_kinematics_of_the_last_state_never_leak_into_another(tool, mesh)
         np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(a[3], b[3])
         assert np.abs(a[0]).max() > 0 and all(not x.any() for x in mesh._gn_scratch[(64, 64)])
+    # a state drawn again (the last two are kept): another mask and a caller's change to the alpha it
+    # was given must not reach the next result
+    T, q, K = views[0]
+    other = np.zeros((64, 64))
+    other[20:40, 10:50] = 1.0
+    a = mesh.gauss_newton(T, q, K, *args(target))
+    a[3][:] = 7.0
+    for m in (other, target):
+        a, b = mesh.gauss_newton(T, q, K, *args(m)), fresh(T, q, K) if m is target else \
+            MeshRenderer(tool, mesh.meshes).gauss_newton(T, q, K, *args(m))
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(a[1], b[1], rtol=1e-12, atol=1e-15)
+        assert a[2] == pytest.approx(b[2], rel=1e-12) and np.array_equal(a[3], b[3])
 
 
 def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh):

@@ -169,6 +169,7 @@ class MeshRenderer:
         self.backend = "mesh"
         self._memo = None
         self._gn_scratch = {}     # (H, W) -> Gauss-Newton scratch buffers, kept zero between calls
+        self._drawn = {}          # the last two silhouettes gauss_newton drew: (state, K, H, W) -> pose and raster
         if meshes is None:
             self._cull_open_links()
 
@@ -295,8 +296,18 @@ class MeshRenderer:
         K = np.asarray(K, float).reshape(3, 3)
         mask = np.ascontiguousarray(mask, dtype=float)
         H, W = mask.shape
-        X, uvz, tw, vis = self._pose(T0, np.asarray(q0, float).reshape(3), K, H, W)
-        buf, _, _, cov = self._raster(uvz, vis, H, W, False)
+        q0 = np.asarray(q0, float).reshape(3)
+        key = (T0.tobytes(), q0.tobytes(), K.tobytes(), H, W)
+        drawn = self._drawn.get(key)    # the same state drawn again (a start scored, then refined from)
+        if drawn is None:
+            X, uvz, tw, vis = self._pose(T0, q0, K, H, W)
+            buf, _, _, cov = self._raster(uvz, vis, H, W, False)
+            if len(self._drawn) >= 2:
+                self._drawn.pop(next(iter(self._drawn)))
+            self._drawn[key] = (X, uvz, tw, vis, buf, cov)
+        else:
+            X, uvz, tw, vis, buf, cov = drawn
+            cov = cov.copy()
         JtJ, Jtr = np.zeros((9, 9)), np.zeros(9)
         valid = np.ascontiguousarray(valid, dtype=float)
         if want_j or w_contour > 0:
