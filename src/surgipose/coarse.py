@@ -39,7 +39,7 @@ class CoarseConfig:
     mode: str = "fast"                 # fast | paper
     score_size: int = 48
     score_tail: float = 1e-3           # the hypotheses' soft edges drawn down to this coverage (0: all; 1e-3
-                                       # scores 12,600 hypotheses in ~half the time and ranks them alike)
+                                       # ranks 12,600 hypotheses alike at 1.2-1.4x the speed)
     score_rgb: bool = False            # rank hypotheses by silhouette + colour (SSIM: slow) or silhouette only
     joint_size: int = 64               # distal crop on which the wrist / jaw grid is scored
     refine_size: int = 128
