@@ -224,6 +224,18 @@ def _shade_sum(al, E, S, sh, color, act, na):
     return Q0, Q1, Q2
 
 
+@nb.njit(cache=True, inline="always")
+def _alpha_row(A, Bv, RA, RB, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o):
+    """Silhouette coverage of row y of state bi into alpha_o (lo, hi, act: the row's scratch)."""
+    xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
+    for x in range(xmin, xmax + 1):
+        na = _active(lo, hi, x, act)
+        if na == 0:
+            continue
+        dx, dy, dz = _ray(Kinv, bi, x, y)
+        alpha_o[bi, y, x] = _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, cut)
+
+
 @nb.njit(cache=True, parallel=True, fastmath=False)
 def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o, parts_o, rgb_o, depth_o,
              want_parts, want_rgb, want_depth, cut):
@@ -233,15 +245,15 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
         y = job % H
         f = F[bi]
         al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
+        if not (want_parts or want_rgb or want_depth):
+            _alpha_row(A, Bv, RA, RB, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
+            continue
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
             na = _active(lo, hi, x, act)
             if na == 0:
                 continue
             dx, dy, dz = _ray(Kinv, bi, x, y)
-            if not (want_parts or want_rgb or want_depth):
-                alpha_o[bi, y, x] = _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, cut)
-                continue
             alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
             if na == 0:
                 continue
@@ -274,13 +286,7 @@ def _forward_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, alpha_o):
         lo = np.zeros(P, dtype=np.int64)
         hi = np.zeros(P, dtype=np.int64)
         for y in range(H):
-            xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
-            for x in range(xmin, xmax + 1):
-                na = _active(lo, hi, x, act)
-                if na == 0:
-                    continue
-                dx, dy, dz = _ray(Kinv, bi, x, y)
-                alpha_o[bi, y, x] = _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, cut)
+            _alpha_row(A, Bv, RA, RB, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
