@@ -120,6 +120,41 @@ def test_parts_depth_rgb_and_back_face_culling(tool, mesh):
     np.testing.assert_allclose(o.depth.numpy(), o2.depth.numpy(), atol=1e-12)
 
 
+def test_chunk_culling_keeps_every_drawn_triangle(tool, mesh, monkeypatch):
+    """The chunks a crop culls (bounding sphere off the crop, or behind the camera) change no pixel: a
+    distal-sized crop that sees part of the tool renders the same with every chunk drawn; and the
+    kernel's rule is the bounding-sphere test it states (checked against numpy, near the camera too)."""
+    ms = mesh.meshes
+    rng = np.random.default_rng(5)
+    for T, q, K in random_views(tool, 4, 64, seed=21):
+        K = K.copy()
+        K[:2, 2] += rng.uniform(-40, 40, 2)           # the crop off centre: part of the tool outside it
+        X, uvz, tw, vis = mesh._pose(T, q, K, 64, 64)
+        assert 0 < vis.sum() < len(vis)                 # some, not all, chunks are culled
+        a = _render(mesh, T, q, K, 64).alpha.numpy()
+        with monkeypatch.context() as m:
+            m.setattr(MeshSet, "visible_chunks", lambda self, Tcl, K, H, W: np.ones(len(self.chunk_link), bool))
+            mesh._memo = None
+            b = _render(mesh, T, q, K, 64).alpha.numpy()
+        mesh._memo = None
+        np.testing.assert_array_equal(a, b)
+    for _ in range(20):                                 # the rule itself, poses near and through z = 0
+        Tcl = np.zeros((len(ms.links), 3, 4))
+        Tcl[:, :, :3] = axis_angle_to_matrix(torch.as_tensor(rng.normal(size=3))).numpy()
+        Tcl[:, :, 3] = rng.normal(size=3) * [0.02, 0.02, 0.03]
+        K = np.array([[900.0, 0, rng.uniform(0, 64)], [0, 900.0, rng.uniform(0, 64)], [0, 0, 1]])
+        T = Tcl[ms.chunk_link]
+        c = np.einsum("cij,cj->ci", T[:, :, :3], ms.chunk_center) + T[:, :, 3]
+        z, r = c[:, 2], ms.chunk_radius
+        near = z - r
+        u = 900.0 * c[:, 0] / np.maximum(z, 1e-9) + K[0, 2]
+        v = 900.0 * c[:, 1] / np.maximum(z, 1e-9) + K[1, 2]
+        rad = 900.0 * r / np.maximum(near, 1e-9) * 1.5 + 2.0
+        inside = (u + rad > -1) & (u - rad < 64) & (v + rad > -1) & (v - rad < 64)
+        ref = ((near <= 1e-4) & (z + r > 1e-4)) | ((near > 1e-4) & inside)
+        np.testing.assert_array_equal(ms.visible_chunks(Tcl, K, 64, 64), ref)
+
+
 def test_pose_and_joint_gradients_match_finite_differences(tool):
     """Autograd (edge sampling) vs central differences of a smooth weighting of the coverage, for the
     rotation increment, translation and every joint (finely supersampled FD reference)."""

@@ -227,6 +227,53 @@ def test_fk_batched_shapes_match_single_evaluations(builtin_tool):
         builtin_tool.fk(torch.zeros(4, 2))
 
 
+@pytest.mark.parametrize("name", ["builtin_tool", "lnd2026", "lnd2024"])
+def test_numpy_fk_screws_and_increment_twists(request, name):
+    """The kernels behind ``fk_links_jac`` / ``increment_twists`` (the LMs' Jacobians): link frames equal
+    the torch FK; each screw moves a point of every link downstream of it as finite differences of the
+    FK do (and no other link); the twists give dX/dx of a camera-frame point for all 9 increments."""
+    from surgipose.geometry import rotvec_to_matrix
+    from surgipose.tool.model import Screws, ToolModel
+
+    model = request.getfixturevalue(name)
+    links = list(model.geometry_links)
+    q = RNG.uniform(-1.0, 1.0, (5, 3))
+    T, screws = model.fk_links_jac(q, links)
+    ref = model.fk(torch.as_tensor(q), links=links)
+    for li, ln in enumerate(links):
+        np.testing.assert_allclose(T[:, li], ref[ln].numpy(), atol=1e-14, rtol=0)
+    assert isinstance(screws, Screws) and len(screws) == 3      # the three SurgiPose joints drive this tool
+    p_l = np.array([0.002, -0.001, 0.004, 1.0])                  # a point fixed to each link (its frame)
+    eps = 1e-6
+    for i in range(3):
+        dq = np.zeros(3)
+        dq[i] = eps
+        Tp, _ = model._fk_links_jac(q + dq, links)
+        Tm, _ = model._fk_links_jac(q - dq, links)
+        fd = ((Tp - Tm) @ p_l)[..., :3] / (2 * eps)              # (B, L, 3)
+        an = np.zeros_like(fd)
+        for ci, sign, jtype, down, w, o in screws:
+            if ci == i:
+                an[:, down] += sign * np.cross(w[:, None], (T @ p_l)[..., :3][:, down] - o[:, None])
+        np.testing.assert_allclose(an, fd, atol=1e-8, rtol=0)
+    # twists: X = Exp(omega) R0 p_s(q0 + dq) + t0 + dt
+    R0 = rotvec_to_matrix(RNG.normal(size=(5, 3)))
+    t0 = RNG.normal(size=(5, 3)) * 0.05 + [0, 0, 0.1]
+    tw = ToolModel.increment_twists(R0, t0, screws, len(links))
+    np.testing.assert_array_equal(tw, ToolModel.increment_twists(R0, t0, list(screws), len(links)))  # plain list
+    np.testing.assert_array_equal(tw[2], ToolModel.increment_twists(R0[2], t0[2], model.fk_links_jac(q[2:3], links)[1],
+                                                                     len(links)))
+    X = lambda x: (np.einsum("bij,blj->bli", rotvec_to_matrix(np.broadcast_to(x[:3], (5, 3))) @ R0,
+                             (model._fk_links_jac(q + x[6:], links)[0] @ p_l)[..., :3]) + (t0 + x[3:6])[:, None])
+    X0 = X(np.zeros(9))
+    for c in range(9):
+        dx = np.zeros(9)
+        dx[c] = eps
+        fd = (X(dx) - X(-dx)) / (2 * eps)
+        an = np.cross(tw[:, :, c, :3], X0) + tw[:, :, c, 3:]
+        np.testing.assert_allclose(an, fd, atol=1e-8, rtol=0, err_msg=f"increment component {c}")
+
+
 @pytest.mark.parametrize("name", ["builtin_tool", "lnd2026"])
 def test_fk_float32_agrees_with_float64(request, name):
     model = request.getfixturevalue(name)

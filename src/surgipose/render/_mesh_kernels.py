@@ -46,6 +46,31 @@ def _bound(A, B, C):
 
 
 @nb.njit(cache=True)
+def visible_chunks(Tcl, chunk_link, center, radius, K, H, W, out):
+    """``out`` (C,) uint8: the chunks whose bounding sphere (``center`` (C, 3) in the frame of link
+    ``chunk_link``, ``radius``) may reach the H x W crop of intrinsics K (Tcl: (L, 3, 4) camera <- link):
+    any that crosses the plane z = 1e-4, and any in front of it whose generous image disc (1.5 x the
+    projected radius + 2 px) overlaps the crop."""
+    fx, fy = K[0, 0], K[1, 1]
+    f = max(fx, fy)
+    for c in range(len(chunk_link)):
+        l = chunk_link[c]
+        p = np.empty(3)
+        for r in range(3):
+            p[r] = Tcl[l, r, 0] * center[c, 0] + Tcl[l, r, 1] * center[c, 1] + Tcl[l, r, 2] * center[c, 2] + Tcl[l, r, 3]
+        z, rad0 = p[2], radius[c]
+        near = z - rad0
+        if near <= 1e-4:
+            out[c] = 1 if z + rad0 > 1e-4 else 0
+            continue
+        zs = max(z, 1e-9)
+        u = fx * p[0] / zs + K[0, 2]
+        v = fy * p[1] / zs + K[1, 2]
+        rad = f * rad0 / near * 1.5 + 2.0
+        out[c] = 1 if (u + rad > -1) and (u - rad < W) and (v + rad > -1) and (v - rad < H) else 0
+
+
+@nb.njit(cache=True)
 def _chunk_range(offsets, vis):
     """Indices of the items of the visible chunks."""
     n = 0
@@ -157,10 +182,10 @@ def _covered(buf, u, v, S):
     return buf[Y, X] != 0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, parallel=True)
 def transform(verts, vlink, Tcl, K, X, uvz):
     """Camera-frame vertices X = R_l v + t_l (Tcl (L, 3, 4) per link) and their projections (u, v, z)."""
-    for k in range(verts.shape[0]):
+    for k in nb.prange(verts.shape[0]):
         l = vlink[k]
         for r in range(3):
             X[k, r] = Tcl[l, r, 0] * verts[k, 0] + Tcl[l, r, 1] * verts[k, 1] + Tcl[l, r, 2] * verts[k, 2] + Tcl[l, r, 3]

@@ -103,17 +103,10 @@ class MeshSet:
 
     def visible_chunks(self, Tcl: np.ndarray, K: np.ndarray, H: int, W: int) -> np.ndarray:
         """Chunks whose bounding sphere may reach the H x W crop of intrinsics K (Tcl: (L, 3, 4) camera <- link)."""
-        T = Tcl[self.chunk_link]
-        c = np.einsum("cij,cj->ci", T[:, :, :3], self.chunk_center) + T[:, :, 3]
-        r = self.chunk_radius
-        z = c[:, 2]
-        near = z - r
-        safe = np.maximum(near, 1e-9)
-        u = K[0, 0] * c[:, 0] / np.maximum(z, 1e-9) + K[0, 2]
-        v = K[1, 1] * c[:, 1] / np.maximum(z, 1e-9) + K[1, 2]
-        rad = max(K[0, 0], K[1, 1]) * r / safe * 1.5 + 2.0          # generous image radius of the sphere
-        inside = (u + rad > -1) & (u - rad < W) & (v + rad > -1) & (v - rad < H)
-        return np.ascontiguousarray(((near <= 1e-4) & (z + r > 1e-4)) | ((near > 1e-4) & inside))
+        out = np.empty(len(self.chunk_link), np.uint8)
+        mk.visible_chunks(np.ascontiguousarray(Tcl), self.chunk_link, self.chunk_center, self.chunk_radius,
+                          np.ascontiguousarray(K, dtype=float), H, W, out)
+        return out.view(np.bool_)
 
 
 def _closed_outward(m) -> bool:

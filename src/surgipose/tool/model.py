@@ -20,15 +20,38 @@ import numpy as np
 import torch
 import trimesh
 
-from ..geometry import axis_angle_to_matrix, np_cross, np_invert, rotvec_to_matrix
+from ..geometry import axis_angle_to_matrix, np_cross, np_invert
 from ..errors import SurgiposeError
 from ..joints import JOINT_NAMES, JointLimits
+from . import _kinematics_kernels as _kin
 
 PARTS = ("shaft", "wrist", "jaw_1", "jaw_2")
 
 
 class ToolModelError(SurgiposeError):
     """A tool description that cannot be used (message names the file and the problem)."""
+
+
+class Screws(list):
+    """The joint screws of :meth:`ToolModel.fk_links_jac`: a list of ``(canonical joint index, sign,
+    type, downstream (bool per link), w (B, 3), o (B, 3))``, plus ``packed``, the same as arrays
+    (canon (S,), sign (S,), prismatic (S,), down (S, L), W (B, S, 3), O (B, S, 3)) for the kernels."""
+
+    packed = None
+
+    @staticmethod
+    def pack(screws):
+        """``screws.packed``, or the arrays built from a plain list of screw tuples."""
+        if getattr(screws, "packed", None) is not None:
+            return screws.packed
+        if not len(screws):
+            return (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.bool_), np.zeros((0, 0), np.bool_),
+                    np.zeros((1, 0, 3)), np.zeros((1, 0, 3)))
+        return (np.array([sc[0] for sc in screws], np.int64), np.array([sc[1] for sc in screws], float),
+                np.array([sc[2] == "prismatic" for sc in screws], np.bool_),
+                np.ascontiguousarray(np.stack([np.asarray(sc[3], bool) for sc in screws])),
+                np.ascontiguousarray(np.stack([sc[4] for sc in screws], 1), dtype=float),
+                np.ascontiguousarray(np.stack([sc[5] for sc in screws], 1), dtype=float))
 
 
 @dataclass
@@ -290,45 +313,63 @@ class ToolModel:
         return out
 
     def _fk_links_jac(self, q: np.ndarray, links: list[str]):
+        c = self._np_chain(tuple(links))
         B = q.shape[0]
-        key = ("np_consts",)
-        if key not in self._cache:
-            desc = {}
-            for j in self.joint_order:
-                desc[j.name] = (np.asarray(j.origin, float), np.asarray(j.axis, float) / np.linalg.norm(j.axis))
-            self._cache[key] = (desc, np_invert(self.spec.T_root_shaft))
-        desc, T_shaft_root = self._cache[key]
-        T = {self.root: np.broadcast_to(T_shaft_root, (B, 4, 4))}
-        moved_by: dict[str, list] = {self.root: []}
-        screws = []
-        for j in self.joint_order:
-            origin, axis = desc[j.name]
-            Tj = T[j.parent] @ origin
+        T = np.empty((B, c["n_frames"], 4, 4))
+        S = len(c["screw_canon"])
+        W, O = np.empty((B, S, 3)), np.empty((B, S, 3))
+        _kin.fk_chain(np.ascontiguousarray(q), c["parent"], c["origin"], c["axis"], c["jtype"], c["canon"], c["sign"],
+                      c["offset"], c["T_shaft_root"], T, W, O)
+        screws = Screws((int(c["screw_canon"][k]), float(c["screw_sign"][k]), c["screw_type"][k], c["down"][k],
+                         W[:, k], O[:, k]) for k in range(S))
+        screws.packed = (c["screw_canon"], c["screw_sign"], c["screw_prism"], c["down"], W, O)
+        return T[:, c["link_frames"]], screws
+
+    def _np_chain(self, links: tuple):
+        """The kinematic tree as the arrays of :func:`surgipose.tool._kinematics_kernels.fk_chain`, and the
+        screws' constant parts for ``links`` (cached per links tuple)."""
+        key = ("np_chain", links)
+        if key in self._cache:
+            return self._cache[key]
+        frame = {self.root: 0}
+        parent, origin, axis, jtype, canon, sign, offset = [], [], [], [], [], [], []
+        s_canon, s_sign, s_type = [], [], []
+        moved_by = {self.root: []}
+        for k, j in enumerate(self.joint_order):
+            parent.append(frame[j.parent])
+            frame[j.child] = k + 1
+            origin.append(np.asarray(j.origin, float))
+            axis.append(np.asarray(j.axis, float) / np.linalg.norm(j.axis))
             up = list(moved_by[j.parent])
             if j.name in self._urdf_to_canon and j.type in ("revolute", "continuous", "prismatic"):
                 i, m = self._urdf_to_canon[j.name]
-                ang = m.sign * q[:, i] + m.offset
-                w = Tj[:, :3, :3] @ axis
-                M = np.zeros((B, 4, 4))
-                M[:, 3, 3] = 1.0
-                if j.type == "prismatic":
-                    M[:, :3, :3] = np.eye(3)
-                    M[:, :3, 3] = ang[:, None] * axis
-                else:
-                    M[:, :3, :3] = rotvec_to_matrix(ang[:, None] * axis)
-                screws.append([i, float(m.sign), j.type, [], w, Tj[:, :3, 3].copy()])
-                up.append(len(screws) - 1)
-                Tj = Tj @ M
-            T[j.child] = Tj
+                jtype.append(_kin.PRISMATIC if j.type == "prismatic" else _kin.REVOLUTE)
+                canon.append(i)
+                sign.append(float(m.sign))
+                offset.append(float(m.offset))
+                s_canon.append(i)
+                s_sign.append(float(m.sign))
+                s_type.append(j.type)
+                up.append(len(s_canon) - 1)
+            else:                            # fixed, or a joint no SurgiPose joint drives (held at 0)
+                jtype.append(_kin.FIXED)
+                canon.append(0)
+                sign.append(0.0)
+                offset.append(0.0)
             moved_by[j.child] = up
+        down = np.zeros((len(s_canon), len(links)), bool)
         for li, ln in enumerate(links):
-            for s in moved_by[ln]:
-                screws[s][3].append(li)
-        for s in screws:
-            down = np.zeros(len(links), bool)
-            down[s[3]] = True
-            s[3] = down
-        return np.stack([T[ln] for ln in links], 1), [tuple(s) for s in screws]
+            down[moved_by[ln], li] = True
+        down.flags.writeable = False
+        c = {"parent": np.array(parent, np.int64), "origin": np.array(origin, float).reshape(-1, 4, 4),
+             "axis": np.array(axis, float).reshape(-1, 3), "jtype": np.array(jtype, np.int64),
+             "canon": np.array(canon, np.int64), "sign": np.array(sign, float), "offset": np.array(offset, float),
+             "T_shaft_root": np.ascontiguousarray(np_invert(self.spec.T_root_shaft), dtype=float),
+             "n_frames": len(frame), "link_frames": np.array([frame[ln] for ln in links], np.int64),
+             "screw_canon": np.array(s_canon, np.int64), "screw_sign": np.array(s_sign, float), "screw_type": s_type,
+             "screw_prism": np.array([t == "prismatic" for t in s_type], np.bool_), "down": down}
+        self._cache[key] = c
+        return c
 
     @staticmethod
     def increment_twists(R0: np.ndarray, t0: np.ndarray, screws, n_links: int) -> np.ndarray:
@@ -339,20 +380,10 @@ class ToolModel:
         states -> (B, L, 9, 6)."""
         batched = R0.ndim == 3
         R0, t0 = (R0, t0) if batched else (R0[None], t0[None])
-        nB = len(R0)
-        tw = np.zeros((nB, n_links, 9, 6))
-        eye = np.eye(3)
-        tw[:, :, 0:3, 0:3] = eye
-        tw[:, :, 0:3, 3:6] = -np_cross(eye[None], t0[:, None])[:, None]     # omega x (X - t0): R turns, t stays
-        tw[:, :, 3:6, 3:6] = eye
-        for i, sign, jtype, down, w, o in screws:
-            wc = sign * np.einsum("bij,bj->bi", R0, w[:nB] if batched else w[:1])
-            if jtype == "prismatic":
-                tw[:, down, 6 + i, 3:6] += wc[:, None]
-            else:
-                oc = np.einsum("bij,bj->bi", R0, o[:nB] if batched else o[:1]) + t0
-                tw[:, down, 6 + i, 0:3] += wc[:, None]
-                tw[:, down, 6 + i, 3:6] -= np_cross(wc, oc)[:, None]
+        canon, sign, prism, down, W, O = Screws.pack(screws)
+        tw = np.empty((len(R0), n_links, 9, 6))
+        _kin.increment_twists(np.ascontiguousarray(R0, dtype=float), np.ascontiguousarray(t0, dtype=float), canon, sign,
+                              prism, down, W, O, tw)
         return tw if batched else tw[0]
 
     @staticmethod
