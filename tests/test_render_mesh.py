@@ -365,3 +365,29 @@ def test_footprint_holds_the_whole_silhouette(tool, mesh):
         away = np.array(T, float)
         away[0, 3] += 1.0                      # 1 m to the side: out of the image
         assert mesh.footprint(away, q, K, 160, 160) is None
+
+
+def test_agreement_is_cached_per_tool_and_renderers(tool, mesh, tmp_path, monkeypatch):
+    """The tracker's hybrid / exact choice reads the silhouette agreement from the cache folder once it
+    was drawn; another mesh set (here: no back-face culling) or supersampling is another entry."""
+    import surgipose.render.mesh as me
+
+    monkeypatch.setenv("SURGIPOSE_CACHE", str(tmp_path))
+    monkeypatch.setattr(me, "_AGREEMENT", {})
+    prim = PrimitiveRenderer(tool, get_primitives(tool))
+    value = me.cached_agreement(prim, mesh, tool, n=2, size=48)
+    assert value == me.silhouette_agreement(prim, mesh, tool, n=2, size=48) and value > 0.9
+    files = list(tmp_path.glob("agreement_*.json"))
+    assert len(files) == 1
+    monkeypatch.setattr(me, "_AGREEMENT", {})                       # a new process: read from the file
+    monkeypatch.setattr(me, "silhouette_agreement", lambda *a, **k: pytest.fail("drawn again"))
+    assert me.cached_agreement(prim, mesh, tool, n=2, size=48) == value
+    files[0].write_text("{not json")                                 # a damaged entry is drawn again
+    monkeypatch.setattr(me, "_AGREEMENT", {})
+    monkeypatch.setattr(me, "silhouette_agreement", lambda *a, **k: 0.5)
+    assert me.cached_agreement(prim, mesh, tool, n=2, size=48) == 0.5
+    ms = mesh.meshes
+    other = MeshRenderer(tool, MeshSet(**{**ms.__dict__, "face_cull": np.zeros_like(ms.face_cull)}))
+    assert me.cached_agreement(prim, other, tool, n=2, size=48) == 0.5
+    assert me.cached_agreement(prim, MeshRenderer(tool, ms, supersample=2), tool, n=2, size=48) == 0.5
+    assert len(list(tmp_path.glob("agreement_*.json"))) == 3

@@ -122,9 +122,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     if fine is not None and cfg.method == "lm":
         mode = cfg.fine_mode
         if mode == "auto":
-            from .render.mesh import silhouette_agreement
+            from .render.mesh import cached_agreement
 
-            mode = "hybrid" if silhouette_agreement(renderer, fine, model) >= cfg.agreement_min else "exact"
+            mode = "hybrid" if cached_agreement(renderer, fine, model) >= cfg.agreement_min else "exact"
         if mode not in ("hybrid", "exact"):
             raise ValueError(f"unknown fine_mode '{cfg.fine_mode}' (auto | hybrid | exact)")
     out_csv = Path(out_csv)

@@ -335,6 +335,47 @@ def silhouette_agreement(a, b, model: ToolModel, n: int = 8, size: int = 96, see
     return float(np.mean(ious))
 
 
+def cached_agreement(search, fine: "MeshRenderer", model: ToolModel, n: int = 8, size: int = 96, seed: int = 0) -> float:
+    """:func:`silhouette_agreement` of a search renderer (round cones, ``search.prims``) and ``fine``,
+    remembered in this process and in the cache folder (:func:`surgipose.render.fit.cache_dir`), keyed
+    by the model, both renderers' geometry and the views: it is the same for every video of a tool,
+    and drawing its views costs a few tenths of a second at the start of each run."""
+    import hashlib
+    import json
+    import os
+
+    from .fit import _model_hash, cache_dir
+
+    prims = getattr(search, "prims", None)
+    if prims is None:
+        return silhouette_agreement(search, fine, model, n, size, seed)
+    h = hashlib.sha1(f"agreement-v1:{_model_hash(model, 0)}:{n}:{size}:{seed}:{fine.S}:{prims.links}".encode())
+    for x in (prims.a, prims.b, prims.ra, prims.rb, prims.part, fine.meshes.verts, fine.meshes.faces,
+              fine.meshes.face_cull):
+        h.update(np.ascontiguousarray(x).tobytes())
+    key = h.hexdigest()[:20]
+    if key in _AGREEMENT:
+        return _AGREEMENT[key]
+    path = None
+    try:
+        path = cache_dir() / f"agreement_{key}.json"
+        value = float(json.loads(path.read_text())["agreement"])
+    except (OSError, ValueError, KeyError, TypeError):
+        value = silhouette_agreement(search, fine, model, n, size, seed)
+        if path is not None:
+            try:
+                tmp = path.with_name(path.name + ".tmp")
+                tmp.write_text(json.dumps({"agreement": value, "tool": model.name}))
+                os.replace(tmp, path)
+            except OSError:                  # a read-only cache: computed again next time
+                pass
+    _AGREEMENT[key] = value
+    return value
+
+
+_AGREEMENT: dict = {}
+
+
 def signed_distance(mask: np.ndarray) -> np.ndarray:
     """Distance (px) from each pixel centre to the boundary of ``mask`` > 0.5: > 0 outside, < 0 inside
     (the boundary is taken half a pixel from the centres of the pixels on either side of it)."""
