@@ -2,7 +2,9 @@
 single-image estimate (coarse + refinement) on each frame, then
 
 * silhouette IoU with the real mask (full image),
-* wrist pitch / yaw / jaw against the encoder readings,
+* wrist pitch / yaw / jaw against the encoder readings, and whether the 180-degree roll twin of the
+  estimate (the same silhouette but for small asymmetries, see README "What a silhouette cannot tell";
+  pitch and yaw mirrored) is nearer to them; the medians are also given up to that twin,
 * distance to the peer's estimate (optimized_ctr: frame-4 origin in mm, shaft axis in degrees),
 * consistency spread: camera and robot base did not move, so T_camera_shaft . inv(T_base_shaft(q1..q4))
   should be the same for all 10; each frame's shaft pose is predicted from every other frame's
@@ -26,7 +28,7 @@ from surgipose.camera import Camera
 from surgipose.coarse import CoarseConfig, coarse_estimate
 from surgipose.crop import make_views
 from surgipose.geometry import rotvec_to_matrix
-from surgipose.joints import q_model_to_dvrk
+from surgipose.joints import q_model_to_dvrk, roll_twin
 from surgipose.refine import LMConfig, refine_lm
 from surgipose.render.fit import get_primitives
 from surgipose.render.mesh import MeshRenderer
@@ -95,7 +97,8 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     ours, peers, bases, tiles = [], [], [], []
     print(f"tool {model.name}; intrinsics B; {len(rows)} real frames; final refinement: {a.fine}")
-    print(f"{'sample':>6} {'IoU':>6} {'pitch_err':>9} {'yaw_err':>8} {'jaw_err':>8} {'peer_mm':>8} {'peer_deg':>8} {'s':>5}")
+    print(f"{'sample':>6} {'IoU':>6} {'pitch_err':>9} {'yaw_err':>8} {'jaw_err':>8} {'twin':>5} {'peer_mm':>8} {'peer_deg':>8} "
+          f"{'s':>5}")
     stats = []
     for r in rows:
         rgb = cv2.imread(str(ROOT / r["rgb_file"]))[..., ::-1].copy()
@@ -117,13 +120,16 @@ def main():
         qj = [float(r[f"q{k}"]) for k in range(1, 7)]
         enc = np.array([qj[4], qj[5], float(r["jaw"])])
         err = np.degrees(d - enc)
+        err_twin = np.degrees(q_model_to_dvrk(roll_twin(T, q)[1]) - enc)
+        twin = float(np.abs(err_twin[:2]).sum()) < float(np.abs(err[:2]).sum())    # nearer in pitch + yaw
         Tp = np.eye(4)
         Tp[:3, :3] = rotvec_to_matrix([float(r["ctr_rx"]), float(r["ctr_ry"]), float(r["ctr_rz"])])
         Tp[:3, 3] = [float(r["ctr_tx_m"]), float(r["ctr_ty_m"]), float(r["ctr_tz_m"])]
         pm = np.linalg.norm(T[:3, 3] - Tp[:3, 3]) * 1e3
         pd = math.degrees(math.acos(np.clip(T[:3, 2] @ Tp[:3, 2], -1, 1)))
-        print(f"{r['sample']:>6} {iou:>6.3f} {err[0]:>9.1f} {err[1]:>8.1f} {err[2]:>8.1f} {pm:>8.1f} {pd:>8.1f} {dt:>5.1f}")
-        stats.append((iou, *np.abs(err), pm, pd))
+        print(f"{r['sample']:>6} {iou:>6.3f} {err[0]:>9.1f} {err[1]:>8.1f} {err[2]:>8.1f} {'yes' if twin else 'no':>5} "
+              f"{pm:>8.1f} {pd:>8.1f} {dt:>5.1f}")
+        stats.append((iou, *np.abs(err), pm, pd, *np.abs(err_twin if twin else err), twin))
         ours.append(T)
         peers.append(Tp)
         bases.append(base_T_4(qj, dh))
@@ -135,6 +141,8 @@ def main():
     s = np.array(stats)
     print(f"median: IoU {np.median(s[:, 0]):.3f}, |pitch| {np.median(s[:, 1]):.1f} deg, |yaw| {np.median(s[:, 2]):.1f} deg, "
           f"|jaw| {np.median(s[:, 3]):.1f} deg, to peer {np.median(s[:, 4]):.1f} mm / {np.median(s[:, 5]):.1f} deg")
+    print(f"up to the roll twin ({int(s[:, 9].sum())} of {len(s)} nearer as the twin): |pitch| {np.median(s[:, 6]):.1f} deg, "
+          f"|yaw| {np.median(s[:, 7]):.1f} deg, |jaw| {np.median(s[:, 8]):.1f} deg")
     so, sp = spread(ours, bases), spread(peers, bases)
     print(f"consistency spread (median / max): ours {so[0]:.1f} / {so[1]:.1f} mm, {so[2]:.1f} / {so[3]:.1f} deg; "
           f"peer {sp[0]:.1f} / {sp[1]:.1f} mm, {sp[2]:.1f} / {sp[3]:.1f} deg")
