@@ -219,6 +219,83 @@ def test_the_frame_after_a_suspect_one_also_starts_from_the_good_state_before_it
     assert list(est.extras["status"]) == ["tracked"] * 8
 
 
+@pytest.mark.parametrize("guard", [True, False])
+def test_a_reinitialisation_that_jumps_right_after_a_tracked_frame_is_lost(tmp_path, builtin_tool, video, monkeypatch,
+                                                                          guard):
+    """Frames 5 and 6 fit as suspect (one suspect frame waits for the next before the coarse search), and
+    at frame 6 the search answers a state 40 deg away that fits worse than a suspect frame: the tool cannot
+    have moved so far in one frame, so frame 6 is "lost" and frame 7 is tracked from frame 5's state
+    (``jump_deg`` 0: the jump is taken as a re-initialisation)."""
+    import surgipose.track as trk
+    from surgipose.coarse import CoarseResult
+    from surgipose.geometry import rotvec_to_matrix
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now = []
+
+    def mask(i):
+        now.append(i)
+        return ms[i]
+
+    suspect = trk._suspect
+    monkeypatch.setattr(trk, "_suspect", lambda cfg, usual: 1e-12 if now[-1] in (5, 6) else suspect(cfg, usual))
+    T_jump = gt.T_camera_shaft[6].copy()
+    T_jump[:3, :3] = rotvec_to_matrix([np.radians(40.0), 0.0, 0.0]) @ T_jump[:3, :3]
+
+    def coarse(renderer, model, camera, m, rgb, cfg, fine=None):
+        assert now[-1] == 6
+        return CoarseResult(T_jump, gt.q[6].copy(), 1e-9, 0.95, 1, 0.0, (0, 0, 10, 10))
+
+    monkeypatch.setattr(trk, "coarse_estimate", coarse)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, backfill=0, lost_factor=1e12, jump_deg=20.0 if guard else 0.0)   # no "far" frame
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 8), mask, tmp_path / "k.csv", cfg,
+                     initial=(gt.T_camera_shaft[0], gt.q[0]))
+    est = read_csv(tmp_path / "k.csv")
+    st = list(est.extras["status"])
+    if guard:
+        assert st == ["tracked"] * 6 + ["lost", "tracked"]
+        assert np.isnan(est.T_camera_shaft[6]).all()
+        assert np.linalg.norm(est.T_camera_tooltip[7][:3, 3] - gt.T_camera_tooltip[7][:3, 3]) < 3e-3   # the jump: ~13 mm
+    else:
+        assert st[6] == "reinitialised"
+        np.testing.assert_allclose(est.T_camera_shaft[6], T_jump, atol=1e-12)
+
+
+def test_jumps_measures_shaft_joint_and_tip_motion(builtin_tool):
+    import surgipose.track as trk
+    from surgipose.geometry import rotvec_to_matrix
+    from surgipose.joints import q_dvrk_to_model
+
+    cfg = trk.TrackConfig()
+    T = np.eye(4)
+    T[2, 3] = 0.1
+    q = q_dvrk_to_model([0.2, -0.1, 0.5])
+    a = (T, q)
+    moved = lambda dT=np.eye(4), dq=(0, 0, 0): (dT @ T, q_dvrk_to_model(np.add([0.2, -0.1, 0.5], dq)))
+    assert not trk._jumps(builtin_tool, a, a, cfg)
+    def about_shaft_origin(deg, shift=(0.0, 0.0, 0.0)):
+        M = np.eye(4)
+        M[:3, :3] = rotvec_to_matrix([0.0, np.radians(deg), 0.0])
+        M[:3, 3] = -M[:3, :3] @ T[:3, 3] + T[:3, 3] + shift
+        return M
+
+    assert not trk._jumps(builtin_tool, a, moved(about_shaft_origin(5.0, (0.002, 0, 0)), (0.1, 0.1, 0.1)), cfg)
+    turn = about_shaft_origin(25.0)
+    assert trk._jumps(builtin_tool, a, moved(turn), cfg)
+    assert trk._jumps(builtin_tool, a, moved(dq=(0.0, np.radians(35.0), 0.0)), cfg)     # wrist yaw
+    shift = np.eye(4)
+    shift[1, 3] = 0.011
+    assert trk._jumps(builtin_tool, a, moved(shift), cfg)
+    assert not trk._jumps(builtin_tool, a, moved(shift), trk.TrackConfig(jump_deg=0.0))
+
+
 def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisation(tmp_path, builtin_tool, video,
                                                                                 monkeypatch):
     """Each frame's LMs hold the rotation with TrackConfig.rot_prior x the median cost of the recent

@@ -76,6 +76,10 @@ class TrackConfig:
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
                                        # mask, and a good frame before them, waits for the next frame before the
                                        # coarse search like one right after a good frame (0: never)
+    jump_deg: float = 20.0             # a re-initialisation right after a tracked frame that moves the shaft by more
+    jump_joint_deg: float = 30.0       # than this, a joint (dVRK values) by more than this or the tip by more than
+    jump_mm: float = 10.0              # this, and fits worse than a suspect frame, is "lost" (the next frame starts
+                                       # from the track again): one bad mask is likelier than that jump (0: off)
     min_mask_px: int = 30
     fill_holes: float = 0.01           # enclosed mask holes up to this fraction of its area are filled (0: off)
     use_rgb: bool = True
@@ -186,6 +190,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 status, T, q, loss, iou, nit, ran, search_new = _one(
                     renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg_f, allow, stage, jc, fine,
                     mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect,
+                    jump_guard=consecutive,
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
                     alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None)
@@ -307,7 +312,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
-         suspect_ok: bool = False, alt=None):
+         suspect_ok: bool = False, alt=None, jump_guard: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -319,7 +324,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     bloat, a part missing) is common, and the search runs if the next frame is no better.
     ``suspect_ok``: the same for a suspect fit that is not far off (after a short mask gap, whose
     frame has no velocity and an older start); one that does not fit runs the search.
-    ``alt``: a second start (T, q) (the last good state before a suspect frame); the lower cost wins."""
+    ``alt``: a second start (T, q) (the last good state before a suspect frame); the lower cost wins.
+    ``jump_guard``: ``prev`` is the previous frame's state, so a re-initialisation that jumps far from it
+    (``TrackConfig.jump_deg`` ...) and fits worse than a suspect frame is "lost"."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -428,6 +435,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ok = iou >= cfg.min_iou and not loss > cfg.lost_factor * cfg.max_cost
     if usual_cost is not None and loss > cfg.lost_factor * usual_cost:
         ok = False                       # far worse than this video's fits: not the tool (or not its mask)
+    if ok and jump_guard and prev is not None and loss > _suspect(cfg, usual_cost) and _jumps(model, prev, (T, q), cfg):
+        ok = False
     status = "reinitialised" if ok else "lost"
     search_new = None
     if ok and mode == "exact":           # the search model's own fit here, so that the next frame has its motion
@@ -463,6 +472,21 @@ def _replace_row(model, row: dict, T, q, loss, iou):
     """A held row takes another estimate of its frame (its status and timing stay)."""
     row.update(KinematicsTable.from_states(model, [row["frame"]], [row["time_s"]], T[None], q[None]).row(0))
     row.update(loss=loss, iou=iou)
+
+
+def _jumps(model, a, b, cfg: TrackConfig) -> bool:
+    """Whether state ``b`` (T_camera_shaft, q) is farther from ``a`` than a tool moves between two frames
+    (``cfg.jump_deg`` of shaft rotation, ``cfg.jump_joint_deg`` of a dVRK joint, ``cfg.jump_mm`` of tip)."""
+    if cfg.jump_deg <= 0:
+        return False
+    from .joints import q_model_to_dvrk
+
+    (Ta, qa), (Tb, qb) = a, b
+    tip = model.fk_numpy(np.stack([qa, qb]))["tooltip"][:, :3, 3]
+    move = np.linalg.norm((Ta[:3, :3] @ tip[0] + Ta[:3, 3]) - (Tb[:3, :3] @ tip[1] + Tb[:3, 3]))
+    dj = np.abs(np.asarray(q_model_to_dvrk(qb)) - np.asarray(q_model_to_dvrk(qa)))
+    return bool(np.degrees(rotation_angle(Ta[:3, :3], Tb[:3, :3])) > cfg.jump_deg or move > 1e-3 * cfg.jump_mm
+                or np.degrees(dj).max() > cfg.jump_joint_deg)
 
 
 def _held(cfg: TrackConfig, cost: float) -> TrackConfig:
