@@ -19,7 +19,7 @@ from .camera import Camera
 from .coarse import CoarseConfig, coarse_estimate, joint_recheck
 from .crop import make_views
 from .geometry import rotation_angle
-from .joints import roll_twin
+from .joints import q_model_to_dvrk, roll_twin
 from .masks import fill_small_holes
 from .objective import hard_iou
 from .refine import LMConfig, RefineConfig, RefineError, refine, refine_lm
@@ -79,7 +79,7 @@ class TrackConfig:
     jump_deg: float = 20.0             # a re-initialisation right after a tracked frame that moves the shaft by more
     jump_joint_deg: float = 30.0       # than this, a joint (dVRK values) by more than this or the tip by more than
     jump_mm: float = 10.0              # this, and fits worse than a suspect frame, is "lost" (the next frame starts
-                                       # from the track again): one bad mask is likelier than that jump (0: off)
+                                       # from the track again): one bad mask is likelier than that jump (jump_deg 0: off)
     min_mask_px: int = 30
     fill_holes: float = 0.01           # enclosed mask holes up to this fraction of its area are filled (0: off)
     use_rgb: bool = True
@@ -435,7 +435,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ok = iou >= cfg.min_iou and not loss > cfg.lost_factor * cfg.max_cost
     if usual_cost is not None and loss > cfg.lost_factor * usual_cost:
         ok = False                       # far worse than this video's fits: not the tool (or not its mask)
-    if ok and jump_guard and prev is not None and loss > _suspect(cfg, usual_cost) and _jumps(model, prev, (T, q), cfg):
+    if ok and jump_guard and loss > _suspect(cfg, usual_cost) and _jumps(model, prev, (T, q), cfg):
         ok = False
     status = "reinitialised" if ok else "lost"
     search_new = None
@@ -479,8 +479,6 @@ def _jumps(model, a, b, cfg: TrackConfig) -> bool:
     (``cfg.jump_deg`` of shaft rotation, ``cfg.jump_joint_deg`` of a dVRK joint, ``cfg.jump_mm`` of tip)."""
     if cfg.jump_deg <= 0:
         return False
-    from .joints import q_model_to_dvrk
-
     (Ta, qa), (Tb, qb) = a, b
     tip = model.fk_numpy(np.stack([qa, qb]))["tooltip"][:, :3, 3]
     move = np.linalg.norm((Ta[:3, :3] @ tip[0] + Ta[:3, 3]) - (Tb[:3, :3] @ tip[1] + Tb[:3, 3]))

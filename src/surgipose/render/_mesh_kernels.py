@@ -55,17 +55,15 @@ def visible_chunks(Tcl, chunk_link, center, radius, K, H, W, out):
     f = max(fx, fy)
     for c in range(len(chunk_link)):
         l = chunk_link[c]
-        p = np.empty(3)
-        for r in range(3):
-            p[r] = Tcl[l, r, 0] * center[c, 0] + Tcl[l, r, 1] * center[c, 1] + Tcl[l, r, 2] * center[c, 2] + Tcl[l, r, 3]
-        z, rad0 = p[2], radius[c]
+        cam = lambda r: Tcl[l, r, 0] * center[c, 0] + Tcl[l, r, 1] * center[c, 1] + Tcl[l, r, 2] * center[c, 2] + Tcl[l, r, 3]
+        z, rad0 = cam(2), radius[c]
         near = z - rad0
         if near <= 1e-4:
             out[c] = 1 if z + rad0 > 1e-4 else 0
             continue
         zs = max(z, 1e-9)
-        u = fx * p[0] / zs + K[0, 2]
-        v = fy * p[1] / zs + K[1, 2]
+        u = fx * cam(0) / zs + K[0, 2]
+        v = fy * cam(1) / zs + K[1, 2]
         rad = f * rad0 / near * 1.5 + 2.0
         out[c] = 1 if (u + rad > -1) and (u - rad < W) and (v + rad > -1) and (v - rad < H) else 0
 

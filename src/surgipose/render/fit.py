@@ -35,6 +35,13 @@ def cache_dir() -> Path:
     return d
 
 
+def write_cache_json(path: Path, obj) -> None:
+    """``obj`` as JSON at ``path`` in the cache folder, atomically (a temporary file renamed over it)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj))
+    os.replace(tmp, path)
+
+
 def _model_hash(model: ToolModel, max_prims: int) -> str:
     h = hashlib.sha1(f"{FIT_VERSION}:{max_prims}:{model.name}".encode())
     T0 = model.fk_numpy(np.zeros(3))
@@ -282,9 +289,7 @@ def get_primitives(model: ToolModel, use_cache: bool = True, refine: bool = True
         info["seconds"] = round(time.perf_counter() - t0, 1)
     prims = snap_shaft(model, prims)
     if use_cache:
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"prims": prims.to_dict(), "fit": info}))
-        os.replace(tmp, path)
+        write_cache_json(path, {"prims": prims.to_dict(), "fit": info})
     return prims
 
 

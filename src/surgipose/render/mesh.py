@@ -342,9 +342,8 @@ def cached_agreement(search, fine: "MeshRenderer", model: ToolModel, n: int = 8,
     and drawing its views costs a few tenths of a second at the start of each run."""
     import hashlib
     import json
-    import os
 
-    from .fit import _model_hash, cache_dir
+    from .fit import _model_hash, cache_dir, write_cache_json
 
     prims = getattr(search, "prims", None)
     if prims is None:
@@ -364,9 +363,7 @@ def cached_agreement(search, fine: "MeshRenderer", model: ToolModel, n: int = 8,
         value = silhouette_agreement(search, fine, model, n, size, seed)
         if path is not None:
             try:
-                tmp = path.with_name(path.name + ".tmp")
-                tmp.write_text(json.dumps({"agreement": value, "tool": model.name}))
-                os.replace(tmp, path)
+                write_cache_json(path, {"agreement": value, "tool": model.name})
             except OSError:                  # a read-only cache: computed again next time
                 pass
     _AGREEMENT[key] = value

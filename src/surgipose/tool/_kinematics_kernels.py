@@ -94,25 +94,29 @@ def increment_twists(R0, t0, canon, sign, prism, down, W, O, tw):
             tw[b, l, 2, 3], tw[b, l, 2, 4] = ty, -tx
         for s in range(canon.shape[0]):
             i = canon[s]
-            wc = np.empty(3)
-            for r in range(3):
-                wc[r] = sign[s] * (R0[b, r, 0] * W[b, s, 0] + R0[b, r, 1] * W[b, s, 1] + R0[b, r, 2] * W[b, s, 2])
+            wc0 = sign[s] * (R0[b, 0, 0] * W[b, s, 0] + R0[b, 0, 1] * W[b, s, 1] + R0[b, 0, 2] * W[b, s, 2])
+            wc1 = sign[s] * (R0[b, 1, 0] * W[b, s, 0] + R0[b, 1, 1] * W[b, s, 1] + R0[b, 1, 2] * W[b, s, 2])
+            wc2 = sign[s] * (R0[b, 2, 0] * W[b, s, 0] + R0[b, 2, 1] * W[b, s, 1] + R0[b, 2, 2] * W[b, s, 2])
+            # a prismatic joint translates what it moves (v = w); a revolute one turns it about its axis
+            # through oc (omega = w, v = -w x oc)
             if prism[s]:
                 for l in range(L):
                     if down[s, l]:
-                        for r in range(3):
-                            tw[b, l, 6 + i, 3 + r] += wc[r]
+                        tw[b, l, 6 + i, 3] += wc0
+                        tw[b, l, 6 + i, 4] += wc1
+                        tw[b, l, 6 + i, 5] += wc2
                 continue
             ocx = R0[b, 0, 0] * O[b, s, 0] + R0[b, 0, 1] * O[b, s, 1] + R0[b, 0, 2] * O[b, s, 2] + tx
             ocy = R0[b, 1, 0] * O[b, s, 0] + R0[b, 1, 1] * O[b, s, 1] + R0[b, 1, 2] * O[b, s, 2] + ty
             ocz = R0[b, 2, 0] * O[b, s, 0] + R0[b, 2, 1] * O[b, s, 1] + R0[b, 2, 2] * O[b, s, 2] + tz
-            cx = wc[1] * ocz - wc[2] * ocy
-            cy = wc[2] * ocx - wc[0] * ocz
-            cz = wc[0] * ocy - wc[1] * ocx
+            cx = wc1 * ocz - wc2 * ocy
+            cy = wc2 * ocx - wc0 * ocz
+            cz = wc0 * ocy - wc1 * ocx
             for l in range(L):
                 if down[s, l]:
-                    for r in range(3):
-                        tw[b, l, 6 + i, r] += wc[r]
+                    tw[b, l, 6 + i, 0] += wc0
+                    tw[b, l, 6 + i, 1] += wc1
+                    tw[b, l, 6 + i, 2] += wc2
                     tw[b, l, 6 + i, 3] -= cx
                     tw[b, l, 6 + i, 4] -= cy
                     tw[b, l, 6 + i, 5] -= cz
