@@ -17,10 +17,10 @@ from .errors import SurgiposeError
 COMMAND_MODULES = [
     "surgipose.commands.info",
     "surgipose.commands.track",
-    "surgipose.evaluate",
+    "surgipose.commands.evaluate",
     "surgipose.commands.segment",
     "surgipose.commands.export",
-    "surgipose.synth.cli",
+    "surgipose.commands.synth",
 ]
 
 

@@ -1,8 +1,6 @@
 """``surgipose tool-info``: load a tool model and print its structure and FK at q = 0."""
 from __future__ import annotations
 
-import numpy as np
-
 
 def register(sub):
     p = sub.add_parser("tool-info", help="load a tool (built-in or URDF) and print links, parts, FK checks")
@@ -11,6 +9,8 @@ def register(sub):
 
 
 def run(args):
+    import numpy as np
+
     from ..tool import load_tool
 
     m = load_tool(args.tool)

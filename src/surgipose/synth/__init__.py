@@ -11,15 +11,32 @@ Library entry points (all seeded and deterministic; MuJoCo renders offscreen, ``
   :class:`SynthScene` renders many frames of one scene;
 * :func:`generate_dataset` -- the seed paper's multi-view training set (resumable, multi-process).
 """
-from .dataset import CollisionChecker, DatasetConfig, generate_dataset
-from .noise import MaskNoise, SensorNoise, noisy_mask
-from .scene import PART_IDS, Frame, Lighting, Material, SynthError, SynthScene, frustum_from_K, render_frame
-from .tissue import Tissue, tissue_texture
-from .trajectories import (TRAJECTORIES, Trajectory, load_dvrk_recording, make_trajectory, needle_pickup,
-                           random_motion, replay, tissue_lift)
-from .video import render_video
+import importlib
+
+# name -> submodule; imported on first use, so that ``import surgipose.synth`` (and the command line that
+# lists its subcommands) does not load MuJoCo and torch
+_WHERE = {
+    **dict.fromkeys(("CollisionChecker", "DatasetConfig", "generate_dataset"), "dataset"),
+    **dict.fromkeys(("MaskNoise", "SensorNoise", "noisy_mask"), "noise"),
+    **dict.fromkeys(("PART_IDS", "Frame", "Lighting", "Material", "SynthError", "SynthScene", "frustum_from_K",
+                     "render_frame"), "scene"),
+    **dict.fromkeys(("Tissue", "tissue_texture"), "tissue"),
+    **dict.fromkeys(("TRAJECTORIES", "Trajectory", "load_dvrk_recording", "make_trajectory", "needle_pickup",
+                     "random_motion", "replay", "tissue_lift"), "trajectories"),
+    "render_video": "video",
+}
 
 __all__ = ["CollisionChecker", "DatasetConfig", "Frame", "Lighting", "MaskNoise", "Material", "PART_IDS",
            "SensorNoise", "SynthError", "SynthScene", "TRAJECTORIES", "Tissue", "Trajectory", "frustum_from_K",
            "generate_dataset", "load_dvrk_recording", "make_trajectory", "needle_pickup", "noisy_mask",
            "random_motion", "render_frame", "render_video", "replay", "tissue_lift", "tissue_texture"]
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

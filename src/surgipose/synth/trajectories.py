@@ -32,7 +32,7 @@ from ..geometry import np_invert, np_transform
 from ..joints import q_dvrk_to_model
 from .scene import SynthError
 
-TRAJECTORIES = ("tissue_lift", "needle_pickup", "random", "replay")
+from ._names import TRAJECTORIES  # noqa: F401  (re-exported; torch-free for the command line)
 
 
 @dataclass

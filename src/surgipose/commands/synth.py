@@ -1,7 +1,7 @@
 """``surgipose synth video`` and ``surgipose synth dataset``: synthetic ground truth with MuJoCo."""
 from __future__ import annotations
 
-from .trajectories import TRAJECTORIES
+from ..synth._names import TRAJECTORIES
 
 
 def _camera_args(p):
@@ -75,9 +75,9 @@ def _load_tool(path):
 
 
 def run_video(args) -> int:
-    from .noise import SensorNoise
-    from .scene import Lighting, SynthError
-    from .video import render_video
+    from ..synth.noise import SensorNoise
+    from ..synth.scene import Lighting, SynthError
+    from ..synth.video import render_video
 
     if args.frames < 0 or (args.frames == 0 and args.trajectory != "replay"):
         raise SynthError(f"--frames must be >= 1 (0 only for replay), got {args.frames}")
@@ -100,8 +100,8 @@ def run_video(args) -> int:
 
 
 def run_dataset(args) -> int:
-    from .dataset import DatasetConfig, generate_dataset
-    from .scene import SynthError
+    from ..synth.dataset import DatasetConfig, generate_dataset
+    from ..synth.scene import SynthError
 
     model = _load_tool(args.tool)
     cam = _camera(args)
