@@ -34,6 +34,20 @@ def _run(builtin_tool, cam, paths, out_csv, drop=(), resume=False, stop=8, initi
                             resume=resume, initial=init)
 
 
+def _assert_information_matches(info, renderer, cam, est, masks, cfg=None):
+    """The information the tracker made as it wrote each row equals what tracked_information computes
+    from the written table (every valid row; its state read back from the CSV)."""
+    from surgipose.track import tracked_information
+
+    H, cost = tracked_information(renderer, est, cam, masks, cfg)
+    rows = [i for i in range(len(est)) if est.valid[i]]
+    assert rows and sorted(info) == sorted(int(est.frame[i]) for i in rows)
+    for i in rows:
+        h, c = info[int(est.frame[i])]
+        np.testing.assert_allclose(h, H[i], rtol=1e-9, atol=1e-12 * np.abs(H[i]).max())
+        assert c == pytest.approx(cost[i], rel=1e-9, abs=1e-15)
+
+
 def test_track_statuses_and_accuracy(tmp_path, builtin_tool, video):
     from surgipose.evaluate import evaluate
     from surgipose.table import read_csv
@@ -563,6 +577,35 @@ def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_to
         assert np.isfinite(k.T_camera_tooltip).all()
 
 
+def test_track_cli_resumed_run_smooths_with_every_rows_information(tmp_path, builtin_tool, video):
+    """The smoother's information comes from the tracker for the rows it fits and is computed from
+    the masks for the rows an earlier, interrupted run wrote: the resumed run's smoothed table is
+    the one the whole table's information gives."""
+    from surgipose.camera_io import load_camera
+    from surgipose.cli import main
+    from surgipose.commands.track import _tracker, _undistorted_mask
+    from surgipose.masks import MaskSource
+    from surgipose.smooth import SmoothConfig, smooth_table
+    from surgipose.table import read_csv
+    from surgipose.track import tracked_information
+
+    cam, paths = video
+    args = ["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
+            "--out", str(tmp_path / "o"), "--no-overlay"]
+    assert main(args + ["--max-frames", "10"]) == 0
+    assert main(args + ["--max-frames", "22", "--resume"]) == 0
+    est = read_csv(tmp_path / "o" / "kinematics.csv")
+    assert list(est.frame) == list(range(22))
+    model, _, fine = _tracker("builtin")
+    c = load_camera(paths["camera"])
+    ms = MaskSource(paths["masks"], size=(c.width, c.height))
+    info = tracked_information(fine, est, c.undistorted(), lambda i: _undistorted_mask(c, ms[i]))
+    want = smooth_table(est, model, SmoothConfig(5, method="information"), info)
+    got = read_csv(tmp_path / "o" / "kinematics_smoothed.csv")
+    np.testing.assert_allclose(got.T_camera_tooltip, want.T_camera_tooltip, atol=1e-9)
+    np.testing.assert_allclose(got.q, want.q, atol=1e-9)
+
+
 @pytest.mark.parametrize("mode", ["hybrid", "exact"])
 def test_track_with_the_exact_mesh_both_modes(tmp_path, builtin_tool, video, mode):
     """The exact-mesh renderer ends every frame; both ways of using it track the clip to a fraction
@@ -583,9 +626,12 @@ def test_track_with_the_exact_mesh_both_modes(tmp_path, builtin_tool, video, mod
     fine = MeshRenderer(builtin_tool)
     assert silhouette_agreement(r, fine, builtin_tool) > TrackConfig().agreement_min
     n = 12
+    info = {}
     summ = track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, n), lambda i: ms[i], tmp_path / "k.csv",
-                        TrackConfig(fine_mode=mode), initial=(gt.T_camera_shaft[0], gt.q[0]), fine=fine)
+                        TrackConfig(fine_mode=mode), initial=(gt.T_camera_shaft[0], gt.q[0]), fine=fine,
+                        information=info)
     assert summ["refine_mode"] == mode and summ["status_counts"]["tracked"] >= n - 1
+    _assert_information_matches(info, fine, cam, read_csv(tmp_path / "k.csv"), lambda i: ms[i])
     sub = KinematicsTable(gt.frame[:n], gt.time_s[:n], gt.T_camera_shaft[:n], gt.q[:n], gt.T_camera_tooltip[:n],
                           {k: v[:n] for k, v in gt.extras.items()})
     res = evaluate(read_csv(tmp_path / "k.csv"), sub, model=builtin_tool)
@@ -618,10 +664,13 @@ def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tm
     ms = MaskSource(paths["masks"])
     cfg = trk.TrackConfig(twin_frames=6)
     roll = lambda est, i: np.degrees(rotation_angle(est.T_camera_shaft[i][:3, :3], gt.T_camera_shaft[i][:3, :3]))
-    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 9), lambda i: ms[i], tmp_path / "k.csv", cfg)
+    info = {}
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 9), lambda i: ms[i], tmp_path / "k.csv", cfg,
+                     information=info)
     est = read_csv(tmp_path / "k.csv")
     assert list(est.frame) == list(range(9))
     assert max(roll(est, i) for i in range(9)) < 10.0          # every row, the held-back ones included
+    _assert_information_matches(info, r, cam, est, lambda i: ms[i], cfg)      # at the rows' replaced states
     off = trk.TrackConfig(twin_frames=0)                        # without the twin: the wrong answer stays
     trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 4), lambda i: ms[i], tmp_path / "o.csv", off)
     assert roll(read_csv(tmp_path / "o.csv"), 0) > 150.0

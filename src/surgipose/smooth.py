@@ -236,10 +236,7 @@ def frame_information(renderer, table: KinematicsTable, camera, masks, crop_size
     index -> boolean mask or None (as the tracker read it); ``sigma_px``, ``depth_tau``: the render
     settings of the fit (:class:`~surgipose.render.base.RenderSettings`).  Rows that are not valid, or
     whose mask is missing or empty, get H = 0 and cost NaN.  -> (H (N, 9, 9), cost (N,))."""
-    import torch
-
     from .crop import make_views
-    from .refine import valid_pixels
 
     n = len(table)
     H, cost = np.zeros((n, 9, 9)), np.full(n, np.nan)
@@ -251,17 +248,26 @@ def frame_information(renderer, table: KinematicsTable, camera, masks, crop_size
         m = masks(int(table.frame[i]))
         if m is None or not np.any(m):
             continue
-        Ks, obs, _ = make_views(camera, np.asarray(m, dtype=bool), None, crop_size, full_size, dtype=torch.float64)
-        c = 0.0
-        for K, o in zip(Ks, obs):
-            v, npx = valid_pixels(o)
-            a, _, ci, _ = renderer.gauss_newton(table.T_camera_shaft[i], table.q[i], K.numpy(), o.mask.numpy(),
-                                                None, v, math.sqrt(1.0 / (npx * len(Ks))), 0.0, True,
-                                                sigma_px, depth_tau)
-            H[i] += a
-            c += ci
-        cost[i] = c
+        Ks, obs, _ = make_views(camera, np.asarray(m, dtype=bool), None, crop_size, full_size)   # the tracker's crops
+        H[i], cost[i] = view_information(renderer, table.T_camera_shaft[i], table.q[i], Ks, obs, sigma_px, depth_tau)
     return H, cost
+
+
+def view_information(renderer, T_camera_shaft, q, Ks, obs, sigma_px: float = 0.35, depth_tau: float = 0.5e-3):
+    """One frame's Gauss-Newton information and cost (:func:`frame_information`) at the state
+    (``T_camera_shaft``, ``q``) from its crops (``Ks``, ``obs``: :func:`surgipose.crop.make_views`)
+    -> (H (9, 9), cost)."""
+    from .refine import valid_pixels
+
+    H, c = np.zeros((9, 9)), 0.0
+    for K, o in zip(Ks, obs):
+        v, npx = valid_pixels(o)
+        a, _, ci, _ = renderer.gauss_newton(np.asarray(T_camera_shaft, dtype=np.float64), np.asarray(q, dtype=np.float64),
+                                            np.asarray(K.numpy(), dtype=np.float64), o.mask.numpy(), None, v,
+                                            math.sqrt(1.0 / (npx * len(Ks))), 0.0, True, sigma_px, depth_tau)
+        H += a
+        c += ci
+    return H, c
 
 
 def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost):

@@ -23,6 +23,7 @@ from .joints import q_model_to_dvrk, roll_twin
 from .masks import fill_small_holes
 from .objective import hard_iou
 from .refine import LMConfig, RefineConfig, RefineError, refine, refine_lm
+from .smooth import view_information
 from .table import STATUSES, KinematicsTable, TableWriter, read_csv, truncate_incomplete
 
 
@@ -113,9 +114,14 @@ QUALITY_COLS = ["status", "loss", "iou", "iterations", "ms"]
 
 
 def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: TrackConfig | None = None,
-                 resume: bool = False, progress=None, initial=None, fine=None):
+                 resume: bool = False, progress=None, initial=None, fine=None, information: dict | None = None):
     """``frames``: iterable of (index, rgb or None, time_s); ``masks``: callable index -> bool mask or None.
     Returns a summary dict; rows are appended to ``out_csv`` as they are produced.
+
+    ``information`` (optional dict): filled with frame index -> (H (9, 9), cost), each written row's
+    Gauss-Newton information for the ``"information"`` smoother, from the crops the tracker made of
+    that frame's mask (what :func:`tracked_information` computes from the table afterwards, without
+    reading and cropping every mask again; timed as the stage "information").
 
     ``fine`` (optional), e.g. the exact-mesh renderer: every estimate (tracked, joint re-check, coarse)
     ends with an LM through it, and its cost is the one reported and compared (``TrackConfig.fine_mode``).
@@ -144,6 +150,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     stats = {s: 0 for s in STATUSES}
     times, iters = [], []
     stage = {k: 0.0 for k in ("decode", "mask", "crop", "optimise", "joint_check", "coarse", "write")}
+    if information is not None:
+        stage["information"] = 0.0
+    final = fine if mode is not None else renderer      # the renderer of every frame's last fit
     vel = None
     prev_ok = None       # frame index of ``prev``
     search = None        # "exact" mode: the search model's own state at prev_ok
@@ -157,6 +166,24 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     pending = []         # rows held back until that is decided
     back = None          # frames since a fresh re-initialisation, fitted again backward (TrackConfig.backfill)
     it = iter(frames)
+
+    def flush():
+        """Write the held rows (and make their information)."""
+        nonlocal pending
+        tw = time.perf_counter()
+        for r in pending:
+            writer.write_row(r)
+        pending, written = [], pending
+        stage["write"] += time.perf_counter() - tw
+        if information is not None:
+            ti = time.perf_counter()
+            for r in written:
+                if r.get("_state") is not None and r["_views"] is not None:
+                    information[r["frame"]] = view_information(final, *r["_state"], *r["_views"][:2],
+                                                               cfg.exact_lm.render.sigma_px,
+                                                               cfg.exact_lm.render.depth_tau)
+            stage["information"] += time.perf_counter() - ti
+
     try:
         while True:
             td = time.perf_counter()
@@ -171,6 +198,11 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             m = usable_mask(masks(idx), cfg)
             stage["mask"] += time.perf_counter() - t0
             row = {"frame": idx, "time_s": t_s}
+            fv = None            # this frame's crops, made once (silhouette fits; the colour crop is per call)
+            if m is not None and not cfg.needs_rgb:
+                tc = time.perf_counter()
+                fv = make_views(camera, m, None, cfg.crop_size, cfg.full_size)
+                stage["crop"] += time.perf_counter() - tc
             if m is None:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
                 vel = search = None
@@ -193,13 +225,14 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     jump_guard=consecutive,
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
-                    alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None)
+                    alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None,
+                    views=fv)
                 suspect = _suspect(cfg, usual)
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
                     # explains the frame better (the free fit wandered along a near tie)
                     h = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, held, False, stage,
-                             False, fine, mode, search if consecutive else None, None, no_coarse=True)
+                             False, fine, mode, search if consecutive else None, None, no_coarse=True, views=fv)
                     if h[0] == "tracked" and h[3] < loss:
                         status, T, q, loss, iou, nit, search_new = *h[:5], nit + h[5], h[7]
                 # one suspect frame after a good one (a bad mask, most often) is reported as it is and
@@ -234,7 +267,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     # where the coarse estimator was tried and the track stood)
                     tw = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, twin["prev"],
                               twin["vel"] if not twin["gap"] else None, cfg_f, False, stage, False, fine, mode,
-                              twin["search"] if not twin["gap"] else None, None, no_coarse=True)
+                              twin["search"] if not twin["gap"] else None, None, no_coarse=True, views=fv)
                     twin["gap"] = False
                     if tw[0] != "tracked":
                         twin = None              # the twin does not even track: the track stands
@@ -265,6 +298,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                                                 "jaw", "jaw_1", "jaw_2")})
             else:
                 row.update(KinematicsTable.from_states(model, [idx], [t_s], T[None], q[None]).row(0))
+                row["_state"] = (T, q)           # (not written) the state, for the information
+            row["_views"] = fv
             ms = 1e3 * (time.perf_counter() - t0)
             row.update(status=status, loss=loss, iou=iou, iterations=nit, ms=ms)
             pending.append(row)
@@ -283,18 +318,15 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                           _held(cfg, float(np.median(recent))) if recent else cfg)
                 back = None
             if twin is None and back is None:
-                tw = time.perf_counter()
-                for r in pending:
-                    writer.write_row(r)
-                pending = []
-                stage["write"] += time.perf_counter() - tw
+                flush()
             stats[status] += 1
             times.append(ms)
             iters.append(nit)
             if progress is not None:
                 progress.update(1)
+        flush()                          # undecided twin or backfill at the end: the track's own rows
     finally:
-        for r in pending:                # undecided twin or backfill: the track's own rows
+        for r in pending:                # interrupted: what was held is written as it is
             writer.write_row(r)
         writer.close()
     n = int(sum(stats.values()))
@@ -312,7 +344,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
-         suspect_ok: bool = False, alt=None, jump_guard: bool = False):
+         suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -326,11 +358,14 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     frame has no velocity and an older start); one that does not fit runs the search.
     ``alt``: a second start (T, q) (the last good state before a suspect frame); the lower cost wins.
     ``jump_guard``: ``prev`` is the previous frame's state, so a re-initialisation that jumps far from it
-    (``TrackConfig.jump_deg`` ...) and fits worse than a suspect frame is "lost"."""
+    (``TrackConfig.jump_deg`` ...) and fits worse than a suspect frame is "lost".
+    ``views``: this frame's crops (:func:`surgipose.crop.make_views` of ``mask``, no colour), made once by
+    the caller; None: made here."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
-    views = None
+    needs_rgb = cfg.method != "lm" or cfg.lm.uses_rgb      # LM fits silhouettes by default
+    views = None if needs_rgb else views
 
     def finish(T, q, it0):
         return _finish(fine, model, views, T, q, it0, cfg, mode)
@@ -340,11 +375,11 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     if prev is not None:
         step = np.zeros(3) if vel is None else vel[0][:3, 3] - vel[1][:3, 3]   # constant-velocity prediction
         try:
-            tc = time.perf_counter()
-            needs_rgb = cfg.method != "lm" or cfg.lm.uses_rgb      # LM fits silhouettes by default
-            views = make_views(camera, mask, rgb if needs_rgb else None, cfg.crop_size, cfg.full_size)
+            if views is None:
+                tc = time.perf_counter()
+                views = make_views(camera, mask, rgb if needs_rgb else None, cfg.crop_size, cfg.full_size)
+                add("crop", tc)
             Ks, obs, wins = views
-            add("crop", tc)
             to = time.perf_counter()
 
             def fit(start, step, start_search):
@@ -471,7 +506,7 @@ def _backfill(renderer, model, camera, back, pending, last, vel, cfg: TrackConfi
 def _replace_row(model, row: dict, T, q, loss, iou):
     """A held row takes another estimate of its frame (its status and timing stay)."""
     row.update(KinematicsTable.from_states(model, [row["frame"]], [row["time_s"]], T[None], q[None]).row(0))
-    row.update(loss=loss, iou=iou)
+    row.update(loss=loss, iou=iou, _state=(T, q))
 
 
 def _jumps(model, a, b, cfg: TrackConfig) -> bool:

@@ -91,15 +91,20 @@ def run_track(args):
     bar = tqdm(total=args.max_frames or n, unit="frame", desc="track")
     cfg = TrackConfig()
     rgb = cfg.needs_rgb          # the default fits silhouettes: no frame is converted or undistorted
+    # the information smoother's input, made by the tracker from its own crops as it writes each row
+    info = {} if smooth_cfg is not None and smooth_cfg.window > 1 and smooth_cfg.method == "information" else None
     summary = track_frames(renderer, model, cam.undistorted(),
                            ((i, cam.undistort_image(f) if rgb else None, t)
                             for i, f, t in iter_frames(args.video, 0, args.max_frames, rgb=rgb)),
                            lambda i: _undistorted_mask(cam, masks[i]),
-                           out / "kinematics.csv", cfg, resume=args.resume, progress=bar, fine=fine)
+                           out / "kinematics.csv", cfg, resume=args.resume, progress=bar, fine=fine,
+                           information=info)
     bar.close()
+    # the tracking stages (decode ... write); the smoother's information is timed on its own
+    t_info = summary["seconds_per_stage"].get("information", 0.0)
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
                    refine_renderer=args.refine_renderer,
-                   seconds_tracking=time.perf_counter() - t0)
+                   seconds_tracking=time.perf_counter() - t0 - t_info)
     expected = min(n, args.max_frames) if n and args.max_frames else n
     done = len(read_csv(out / "kinematics.csv")) if (out / "kinematics.csv").is_file() else 0
     if expected and done < expected:
@@ -127,11 +132,18 @@ def run_track(args):
             from ..track import tracked_information
 
             t1 = time.perf_counter()
-            bar = tqdm(total=len(table), unit="frame", desc="information")
+            # rows the tracker did not fit in this run (an earlier run's, resumed) are read and cropped again
+            rest = [i for i in range(len(table)) if table.valid[i] and int(table.frame[i]) not in info]
+            bar = tqdm(total=len(table), unit="frame", desc="information", disable=not rest)
+            todo = set(int(table.frame[i]) for i in rest)
             information = tracked_information(fine or renderer, table, cam.undistorted(),
-                                              lambda i: _undistorted_mask(cam, masks[i]), cfg, progress=bar)
+                                              lambda i: _undistorted_mask(cam, masks[i]) if i in todo else None,
+                                              cfg, progress=bar)
             bar.close()
-            summary["seconds_information"] = time.perf_counter() - t1
+            for i, f in enumerate(table.frame):
+                if int(f) in info:
+                    information[0][i], information[1][i] = info[int(f)]
+            summary["seconds_information"] = t_info + time.perf_counter() - t1
         smooth_table(table, model, smooth_cfg, information).write_csv(out / "kinematics_smoothed.csv")
         summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth,
                                "method": smooth_cfg.method, "jaw_window_frames": smooth_cfg.jaw_window}
