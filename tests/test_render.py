@@ -177,6 +177,18 @@ def _scene(tool):
     return cam, T, q
 
 
+def test_mask_pixels_equal_nonzero():
+    from surgipose.crop import mask_pixels
+
+    rng = np.random.default_rng(0)
+    for shape in ((480, 640), (7, 3), (1, 9)):
+        m = rng.random(shape) < 0.3
+        for got, want in zip(mask_pixels(m), np.nonzero(m)):
+            assert got.dtype == want.dtype and np.array_equal(got, want)
+    empty = mask_pixels(np.zeros((4, 5), bool))
+    assert all(len(a) == 0 for a in empty)
+
+
 def test_observation_crops_equal_the_crop_of_the_whole_image():
     """make_observation resamples only the window's part of the mask and image (with a margin for
     the interpolation taps): the same crops as from the whole image, for windows inside, across the

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .crop import make_observation, make_views
+from .crop import make_observation, make_views, mask_pixels
 from .geometry import rotvec_to_matrix
 from .joints import q_dvrk_to_model, roll_twin
 from .objective import LossWeights, loss_terms, total_loss
@@ -95,7 +95,7 @@ def mask_geometry(mask: np.ndarray, with_band: bool = False):
     when they are found, else the principal axis of the mask's half nearest its entry (of the whole
     mask for a tool wholly in view)."""
     H, W = mask.shape
-    ys, xs = np.nonzero(mask)
+    ys, xs = mask_pixels(mask)
     pts = np.stack([xs, ys], 1).astype(float)
     c = pts.mean(0)
     X = pts - c

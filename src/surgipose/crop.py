@@ -10,10 +10,16 @@ from .camera import Camera, crop_image, crop_valid
 from .objective import Observation
 
 
+def mask_pixels(mask: np.ndarray):
+    """``np.nonzero`` of a 2-D mask, (ys, xs) in the same row-major order, at a third of its cost (one
+    flat index array, split by division)."""
+    return np.divmod(np.flatnonzero(mask), mask.shape[1])
+
+
 def mask_window(mask: np.ndarray, margin: float = 1.25, min_size: float = 24.0, pixels=None):
     """Square window (x0, y0, side, side) around the mask's bounding box (``pixels``: its
     ``np.nonzero`` when the caller has it)."""
-    ys, xs = np.nonzero(mask) if pixels is None else pixels
+    ys, xs = mask_pixels(mask) if pixels is None else pixels
     if len(xs) == 0:
         raise ValueError("empty mask")
     cx, cy = 0.5 * (xs.min() + xs.max()), 0.5 * (ys.min() + ys.max())
@@ -28,7 +34,7 @@ def distal_window(mask: np.ndarray, shaft_width_px: float | None = None, extent:
     does not, the end of the principal axis farther from the image border).  Side = ``extent`` x the
     shaft width (estimated from the mask area / length when not given), clipped to the mask box."""
     H, W = mask.shape
-    ys, xs = np.nonzero(mask) if pixels is None else pixels
+    ys, xs = mask_pixels(mask) if pixels is None else pixels
     if len(xs) == 0:
         raise ValueError("empty mask")
     border = (xs == 0) | (ys == 0) | (xs == W - 1) | (ys == H - 1)
@@ -87,7 +93,7 @@ def make_views(camera: Camera, mask: np.ndarray, image: np.ndarray | None, dista
     """Two crops of one frame: the whole mask (shaft axis) and the distal end (wrist, jaws).
     -> (list of K tensors, list of Observations, list of windows)."""
     Ks, obs, wins = [], [], []
-    px = np.nonzero(mask)
+    px = mask_pixels(mask)
     for win, size in ((mask_window(mask, margin=1.1, pixels=px), full_size), (distal_window(mask, pixels=px), distal_size)):
         o, K, _ = make_observation(camera, mask, image, win, size, dtype)
         if parts is not None:
