@@ -10,6 +10,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -24,7 +25,7 @@ from surgipose.table import read_csv
 from surgipose.tool import load_tool
 from surgipose.render.mesh import MeshRenderer
 from surgipose.smooth import SmoothConfig, smooth_table
-from surgipose.track import TrackConfig, track_frames, tracked_information
+from surgipose.track import TrackConfig, track_frames
 from surgipose.videoread import iter_frames
 
 
@@ -93,17 +94,23 @@ def main():
                 if a.init == "gt":
                     prev = (gt.T_camera_shaft[0], gt.q[0])
                 t0 = time.perf_counter()
+                # the smoother's information from the tracker, as `surgipose track` makes it
+                made = {} if a.smooth > 1 and a.smooth_method == "information" else None
                 summ = track_frames(renderer, model, cam, frames, lambda i: ms[i], out, cfg, initial=prev,
-                                    fine=fine)
-                dt = time.perf_counter() - t0
+                                    fine=fine, information=made)
+                dt = time.perf_counter() - t0 - summ["seconds_per_stage"].get("information", 0.0)
                 est = read_csv(out)
                 sc = summ["status_counts"]
                 ms_frame = summ["ms_per_frame_median"]
                 runs = [(mk, est)]
                 if a.smooth > 1:
                     tag = {"local": "sm", "median": "med", "information": "inf"}[a.smooth_method]
-                    info = (tracked_information(fine or renderer, est, cam, lambda i: ms[i], cfg)
-                            if a.smooth_method == "information" else None)
+                    info = None
+                    if made is not None:
+                        info = (np.zeros((len(est), 9, 9)), np.full(len(est), np.nan))
+                        for i, f in enumerate(est.frame):
+                            if int(f) in made:
+                                info[0][i], info[1][i] = made[int(f)]
                     runs.append((f"{mk}+{tag}{a.smooth}",
                                  smooth_table(est, model, SmoothConfig(a.smooth, method=a.smooth_method), info)))
                 for label, tab in runs:
