@@ -145,3 +145,29 @@ def test_fill_small_holes_fills_enclosed_specks_only():
     assert not fill_small_holes(np.zeros((5, 5), bool)).any()
     big = fill_small_holes(m, max_fraction=0.2)
     assert big[30:45, 30:45].all()
+
+
+def test_fill_small_holes_equals_its_definition_on_random_masks():
+    """Filled: each 4-connected background region inside the mask's bounding box that does not touch
+    the box's edge, with at most max(16 px, max_fraction x the mask's area) pixels."""
+    from scipy import ndimage
+
+    from surgipose.masks import fill_small_holes
+
+    rng = np.random.default_rng(3)
+    for k in range(40):
+        h, w = rng.integers(8, 120, 2)
+        m = ndimage.binary_dilation(rng.random((h, w)) < rng.uniform(0.02, 0.3), iterations=int(rng.integers(1, 4)))
+        m &= rng.random((h, w)) > rng.uniform(0.0, 0.2)          # specks punched into it
+        frac = float(rng.choice([0.0, 0.01, 0.1]))
+        want = m.copy()
+        ys, xs = np.nonzero(m)
+        if len(ys):
+            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+            lab, n = ndimage.label(~m[y0:y1, x0:x1])              # 4-connected by default
+            edge = set(np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]])))
+            limit = max(16.0, frac * m.sum())
+            for i in range(1, n + 1):
+                if i not in edge and (lab == i).sum() <= limit:
+                    want[y0:y1, x0:x1] |= lab == i
+        assert np.array_equal(fill_small_holes(m, frac), want), k

@@ -236,14 +236,19 @@ def fill_small_holes(mask: np.ndarray, max_fraction: float = 0.01) -> np.ndarray
     x0, y0, bw, bh = cv2.boundingRect(u8)
     if bw == 0 or m.all():
         return m
-    sub = m[y0:y0 + bh, x0:x0 + bw]          # an enclosed hole lies inside the mask's bounding box
-    _, lab, stats, _ = cv2.connectedComponentsWithStats((~sub).astype(np.uint8), connectivity=4)
-    limit = max(16.0, max_fraction * float(np.count_nonzero(sub)))
-    x, y, w, h, area = (stats[:, k] for k in range(5))
-    inner = (x > 0) & (y > 0) & (x + w < bw) & (y + h < bh) & (area <= limit)
-    inner[0] = False                     # label 0: the mask's own pixels
-    if not inner.any():
+    # an enclosed hole lies inside the mask's bounding box: the background there, framed by one more
+    # background pixel, minus what a 4-connected flood from that frame reaches
+    holes = np.ones((bh + 2, bw + 2), np.uint8)
+    np.logical_not(m[y0:y0 + bh, x0:x0 + bw], out=holes[1:-1, 1:-1].view(bool))
+    cv2.floodFill(holes, None, (0, 0), 0, flags=4)
+    holes = holes[1:-1, 1:-1]
+    if not holes.any():
+        return m
+    _, lab, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
+    small = stats[:, cv2.CC_STAT_AREA] <= max(16.0, max_fraction * float(np.count_nonzero(u8[y0:y0 + bh, x0:x0 + bw])))
+    small[0] = False                     # label 0: the mask and the outside
+    if not small.any():
         return m
     out = m.copy()
-    out[y0:y0 + bh, x0:x0 + bw] |= inner[lab]
+    out[y0:y0 + bh, x0:x0 + bw] |= small[lab]
     return out
