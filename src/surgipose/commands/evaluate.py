@@ -22,7 +22,8 @@ def register(sub):
 
 def run(args) -> int:
     from ..camera_io import load_camera
-    from ..evaluate import EvaluationError, format_report, per_frame_errors, summarize, write_json, write_per_frame_csv, write_plots
+    from ..evaluate import (EvaluationError, format_report, per_frame_errors, summarize, write_json,
+                            write_per_frame_csv, write_plots)
     from ..table import read_csv
     from ..tool import load_tool
 
