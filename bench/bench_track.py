@@ -10,7 +10,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -25,7 +24,7 @@ from surgipose.table import read_csv
 from surgipose.tool import load_tool
 from surgipose.render.mesh import MeshRenderer
 from surgipose.smooth import SmoothConfig, smooth_table
-from surgipose.track import TrackConfig, track_frames
+from surgipose.track import TrackConfig, track_frames, tracked_information
 from surgipose.videoread import iter_frames
 
 
@@ -105,12 +104,8 @@ def main():
                 runs = [(mk, est)]
                 if a.smooth > 1:
                     tag = {"local": "sm", "median": "med", "information": "inf"}[a.smooth_method]
-                    info = None
-                    if made is not None:
-                        info = (np.zeros((len(est), 9, 9)), np.full(len(est), np.nan))
-                        for i, f in enumerate(est.frame):
-                            if int(f) in made:
-                                info[0][i], info[1][i] = made[int(f)]
+                    info = (tracked_information(fine or renderer, est, cam, lambda i: ms[i], cfg, known=made)
+                            if made is not None else None)
                     runs.append((f"{mk}+{tag}{a.smooth}",
                                  smooth_table(est, model, SmoothConfig(a.smooth, method=a.smooth_method), info)))
                 for label, tab in runs:

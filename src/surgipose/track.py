@@ -627,15 +627,24 @@ def usable_mask(m, cfg: TrackConfig):
     return None if m is None or m.sum() < cfg.min_mask_px else m
 
 
-def tracked_information(renderer, table, camera: Camera, masks, cfg: TrackConfig | None = None, progress=None):
+def tracked_information(renderer, table, camera: Camera, masks, cfg: TrackConfig | None = None, progress=None,
+                        known: dict | None = None):
     """Each row's Gauss-Newton information for the ``"information"`` smoother
     (:func:`surgipose.smooth.frame_information`), with the masks prepared as the tracker prepared them
     (small holes filled; a mask under ``cfg.min_mask_px`` is none) and its crops and edge sharpness.
-    ``renderer``: the tracker's final one (``fine`` where it had one).  -> (H (N, 9, 9), cost (N,))."""
+    ``renderer``: the tracker's final one (``fine`` where it had one).  ``known``: frame index ->
+    (H, cost) already made (``track_frames(information=...)``); only the other rows read their masks.
+    -> (H (N, 9, 9), cost (N,))."""
     from .smooth import frame_information
 
     cfg = cfg or TrackConfig()
-    return frame_information(renderer, table, camera, lambda i: usable_mask(masks(i), cfg), cfg.crop_size,
-                             cfg.full_size, cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau,
-                             progress=progress)
+    known = known or {}
+    H, cost = frame_information(renderer, table, camera,
+                                lambda i: None if i in known else usable_mask(masks(i), cfg), cfg.crop_size,
+                                cfg.full_size, cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau,
+                                progress=progress)
+    for k, f in enumerate(table.frame):
+        if int(f) in known:
+            H[k], cost[k] = known[int(f)]
+    return H, cost
 

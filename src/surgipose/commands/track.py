@@ -133,16 +133,12 @@ def run_track(args):
 
             t1 = time.perf_counter()
             # rows the tracker did not fit in this run (an earlier run's, resumed) are read and cropped again
-            rest = [i for i in range(len(table)) if table.valid[i] and int(table.frame[i]) not in info]
-            bar = tqdm(total=len(table), unit="frame", desc="information", disable=not rest)
-            todo = set(int(table.frame[i]) for i in rest)
+            bar = tqdm(total=len(table), unit="frame", desc="information",
+                       disable=all(int(f) in info for f in table.frame[table.valid]))
             information = tracked_information(fine or renderer, table, cam.undistorted(),
-                                              lambda i: _undistorted_mask(cam, masks[i]) if i in todo else None,
-                                              cfg, progress=bar)
+                                              lambda i: _undistorted_mask(cam, masks[i]), cfg, progress=bar,
+                                              known=info)
             bar.close()
-            for i, f in enumerate(table.frame):
-                if int(f) in info:
-                    information[0][i], information[1][i] = info[int(f)]
             summary["seconds_information"] = t_info + time.perf_counter() - t1
         smooth_table(table, model, smooth_cfg, information).write_csv(out / "kinematics_smoothed.csv")
         summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth,
