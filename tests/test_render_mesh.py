@@ -102,6 +102,46 @@ def test_coverage_matches_independent_rasteriser_and_cones(tool, mesh):
         assert ((a > 0.5) & (c > 0.5)).sum() / ((a > 0.5) | (c > 0.5)).sum() > 0.985
 
 
+def _drawn_cells(r, uvz, vis, H):
+    """Every drawn triangle filled (the z-buffer pass's raster, cell by cell)."""
+    ms = r.meshes
+    buf = np.zeros((H * r.S, H * r.S), np.uint8)
+    mk.raster(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, H, H, r.S, False, buf, np.zeros((1, 1)),
+              np.zeros((1, 1), np.int64))
+    return buf
+
+
+def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, mesh):
+    """The silhouette pass fills cells from the winding of the drawn triangles' boundary chain: the
+    same cells as filling each triangle, with and without back-face culling, for crops that see the
+    whole tool, part of it (chunks culled: the chain then runs along their seams) or that cut through
+    the camera plane (triangles behind it not drawn); the accumulator is left zero for the next call."""
+    ms = mesh.meshes
+    nocull = MeshRenderer(tool, MeshSet(**{**ms.__dict__, "face_cull": np.zeros_like(ms.face_cull)}))
+    rng = np.random.default_rng(11)
+    n_part = n_near = 0
+    for k, (T, q, K) in enumerate(random_views(tool, 24, 64, seed=31)):
+        T, K = np.array(T, float), np.array(K, float)
+        if k % 3 == 1:
+            K[:2, 2] += rng.uniform(-50, 50, 2)           # off centre: part of the tool outside the crop
+        if k % 3 == 2:
+            T[2, 3] = rng.uniform(-0.01, 0.01)             # the camera plane through the tool
+        for r in (mesh, nocull):
+            X, uvz, tw, vis = r._pose(T, np.asarray(q, float), K, 64, 64)
+            n_part += k % 3 == 1 and vis.sum() < len(vis)
+            n_near += k % 3 == 2 and bool((uvz[:, 2] <= mk.ZNEAR).any())
+            buf, _, _, cov = r._raster(uvz, vis, 64, 64, False)
+            ref = _drawn_cells(r, uvz, vis, 64)
+            np.testing.assert_array_equal(buf, ref)
+            assert not r._fill_scratch[(64, 64)][0].any() and not r._chain[1].any()
+    assert n_part > 4 and n_near > 4
+    assert ms.face_edge.shape == ms.faces.shape      # every triangle edge is in the edge list (both ways)
+    e = ms.edges[ms.face_edge]
+    a, b = ms.faces, ms.faces[:, [1, 2, 0]]
+    np.testing.assert_array_equal(np.where(ms.face_edge_sign > 0, e[..., 0], e[..., 1]), a)
+    np.testing.assert_array_equal(np.where(ms.face_edge_sign > 0, e[..., 1], e[..., 0]), b)
+
+
 def test_parts_depth_rgb_and_back_face_culling(tool, mesh):
     T, q, K = random_views(tool, 1, 80, seed=2)[0]
     full = RenderSettings()

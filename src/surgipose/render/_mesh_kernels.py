@@ -1,8 +1,10 @@
 """Numba CPU kernels of the exact-mesh silhouette renderer (:mod:`surgipose.render.mesh`).
 
-* Rasterisation: every triangle is filled, span by span, into a supersampled (S x S per pixel)
-  buffer whose cell centres are the sample points; pixel coverage = covered cells / S^2.  Depth,
-  part and headlight shading come from a z-buffer over the same cells when they are wanted.
+* Rasterisation: the silhouette is a supersampled (S x S per pixel) buffer whose cell centres are
+  the sample points; pixel coverage = covered cells / S^2.  It is filled from the boundary chain of
+  the drawn triangles (:func:`face_signs`, :func:`contour_chain`, :func:`winding_fill`: a cell is
+  covered where the chain winds around it); depth, part and headlight shading come from a z-buffer
+  over the same cells, every triangle filled span by span (:func:`raster`), when they are wanted.
 * Derivatives by edge sampling: the coverage of a pixel changes only where the outline of the
   silhouette crosses it, by (outward normal velocity of the outline) x (outline length).  Outline
   candidates are the mesh's contour edges -- both adjacent triangles on the same side of the
@@ -157,6 +159,110 @@ def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zb
                     buf[y, x] = 1
                     zbuf[y, x] = zc
                     fbuf[y, x] = f
+
+
+@nb.njit(cache=True, parallel=True)
+def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w):
+    """``w`` (F,) int8: for each triangle :func:`raster` draws (those of the visible chunks in front of
+    z = ZNEAR, not degenerate, and facing the camera where culled) the sign of its projected area in
+    cell coordinates, +1 or -1; 0 for every other triangle."""
+    for c in nb.prange(len(vis)):
+        lo, hi = chunk_faces[c], chunk_faces[c + 1]
+        if not vis[c]:
+            for f in range(lo, hi):
+                w[f] = 0
+            continue
+        for f in range(lo, hi):
+            i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+            w[f] = 0
+            if uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR:
+                continue
+            x0, y0 = (uvz[i0, 0] + 0.5) * S - 0.5, (uvz[i0, 1] + 0.5) * S - 0.5
+            x1, y1 = (uvz[i1, 0] + 0.5) * S - 0.5, (uvz[i1, 1] + 0.5) * S - 0.5
+            x2, y2 = (uvz[i2, 0] + 0.5) * S - 0.5, (uvz[i2, 1] + 0.5) * S - 0.5
+            area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+            if abs(area) < 1e-12 or (face_cull[f] and area > 0):
+                continue
+            w[f] = 1 if area > 0 else -1
+
+
+@nb.njit(cache=True)
+def contour_chain(w, face_edge, face_edge_sign, coef, out_e, out_c):
+    """The boundary of the drawn triangles as a 1-chain: each triangle of sign ``w`` = +-1 adds its
+    three edges, traversed in its own vertex order, times ``w`` (so that each encloses +1); an edge
+    shared by two drawn triangles of one surface cancels.  ``face_edge`` (F, 3): the edge (index into
+    the edge list) from vertex k to k + 1 of each triangle, ``face_edge_sign`` +1 where that runs
+    from edges[e, 0] to edges[e, 1].  Writes the edges whose coefficient is not 0 and the coefficient
+    (as run from edges[e, 0] to edges[e, 1]) to ``out_e`` / ``out_c`` in edge order and returns their
+    number.  ``coef`` (E,) int32 scratch, zero on entry and left zero."""
+    for f in range(len(w)):
+        s = w[f]
+        if s != 0:
+            for k in range(3):
+                coef[face_edge[f, k]] += s * face_edge_sign[f, k]
+    n = 0
+    for e in range(len(coef)):
+        if coef[e] != 0:
+            out_e[n] = e
+            out_c[n] = coef[e]
+            coef[e] = 0
+            n += 1
+    return n
+
+
+@nb.njit(cache=True, parallel=True)
+def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf):
+    """Fill ``buf`` (H*S, W*S) uint8 with the cells whose centre the chain (:func:`contour_chain`)
+    winds around at least once, i.e. that at least one drawn triangle covers: the same cells as
+    :func:`raster` draws (up to centres exactly on an outline edge), from the outline alone.  Each
+    chain edge adds its coefficient to the cells right of where it crosses each cell row (rows
+    half-open in y, so a vertex on a row counts once; crossings left of the crop count from column 0),
+    then every row is summed from the left.  ``acc`` (H*S, W*S) int32 scratch, zero on entry and left
+    zero; ``span`` (H*S, 2) int64 scratch.  Parallel over NBLOCK bands of rows (each writes only its
+    own rows)."""
+    HS, WS = H * S, W * S
+    rows = ((H + NBLOCK - 1) // NBLOCK) * S
+    for b in nb.prange(NBLOCK):
+        r_lo, r_hi = b * rows, min(HS, (b + 1) * rows)
+        if r_lo >= r_hi:
+            continue
+        for y in range(r_lo, r_hi):
+            span[y, 0], span[y, 1] = WS, -1
+        for k in range(n):
+            e = chain_e[k]
+            i, j = edges[e, 0], edges[e, 1]
+            ya, yb = (uvz[i, 1] + 0.5) * S - 0.5, (uvz[j, 1] + 0.5) * S - 0.5
+            if ya == yb:
+                continue
+            y0, y1 = (ya, yb) if ya < yb else (yb, ya)
+            lo = max(r_lo, math.ceil(y0))
+            hi = min(r_hi - 1, math.ceil(y1) - 1)
+            if lo > hi:
+                continue
+            xa, xb = (uvz[i, 0] + 0.5) * S - 0.5, (uvz[j, 0] + 0.5) * S - 0.5
+            if xa >= WS - 1 and xb >= WS - 1:
+                continue
+            val = -chain_c[k] if yb > ya else chain_c[k]
+            slope = (xb - xa) / (yb - ya)
+            for y in range(lo, hi + 1):
+                col = math.floor(xa + (y - ya) * slope) + 1
+                if col < WS:
+                    col = max(col, 0)
+                    acc[y, col] += val
+                    span[y, 0] = min(span[y, 0], col)
+                    span[y, 1] = max(span[y, 1], col)
+        for y in range(r_lo, r_hi):
+            c0, c1 = span[y, 0], span[y, 1]
+            if c1 < 0:
+                buf[y, :] = 0
+                continue
+            buf[y, :c0] = 0
+            s = 0
+            for x in range(c0, c1 + 1):
+                s += acc[y, x]
+                acc[y, x] = 0
+                buf[y, x] = 1 if s > 0 else 0
+            buf[y, c1 + 1:] = 1 if s > 0 else 0
 
 
 @nb.njit(cache=True, parallel=True)

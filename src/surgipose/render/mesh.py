@@ -4,10 +4,12 @@ Where the round-cone model (:mod:`surgipose.render.primitives`) is an approximat
 meshes, this backend draws the meshes themselves, each link moved rigidly by its FK transform, so
 the silhouette is the model's up to decimation (``max_faces`` per link) and supersampling.
 
-* **Coverage**: every triangle is filled into an S x S supersampled buffer per pixel (cell centres
+* **Coverage**: the silhouette is filled into an S x S supersampled buffer per pixel (cell centres
   are the sample points; S = 4 by default) -- a box-filtered hard silhouette, no blur and no
-  soft-edge bias.  Per-part coverage, depth and headlight-shaded colour come from a z-buffer over
-  the same cells (no gradient).
+  soft-edge bias.  It is filled from the winding number of the drawn triangles' boundary (the
+  outline and chunk seams, a few thousand edges), which gives the same cells as filling every
+  triangle at about half the cost.  Per-part coverage, depth and headlight-shaded colour come from a
+  z-buffer over the same cells, every triangle drawn (no gradient).
 * **Derivatives** (of the silhouette): edge sampling of the outline, see
   :mod:`surgipose.render._mesh_kernels`.  They are exact for the box-filtered coverage up to the
   sampling of the outline (one sample per cell of length), and visibility at occlusion boundaries is
@@ -51,6 +53,8 @@ class MeshSet:
     chunk_link: np.ndarray    # (C,) link index
     chunk_center: np.ndarray  # (C, 3) bounding sphere of the chunk's vertices, link frame
     chunk_radius: np.ndarray  # (C,)
+    face_edge: np.ndarray     # (F, 3) the edge from vertex k to vertex k + 1 of each triangle
+    face_edge_sign: np.ndarray  # (F, 3) int8: +1 where that runs edges[e, 0] -> edges[e, 1], -1 the other way
 
     @classmethod
     def from_model(cls, model: ToolModel, max_faces: int | None = 6000, chunk: int = 256) -> "MeshSet":
@@ -59,7 +63,7 @@ class MeshSet:
         grouped into spatial chunks of at most ``chunk`` triangles, culled as a whole when their
         bounding sphere is outside the crop (most of a long shaft is)."""
         acc = {k: [] for k in ("verts", "vlink", "faces", "fpart", "fcol", "fcull", "edges", "opp", "cf", "ce", "cl",
-                               "cc", "cr")}
+                               "cc", "cr", "fe", "fes")}
         nv = nf = ne = 0
         links = list(model.geometry_links)
         for li, ln in enumerate(links):
@@ -77,6 +81,9 @@ class MeshSet:
             ec = face_chunk[ef]
             order = np.argsort(ec, kind="stable")
             e, o, ec = e[order], o[order], ec[order]
+            fe, fes = _face_edges(f, e)
+            acc["fe"].append(fe + ne)
+            acc["fes"].append(fes)
             for c in range(len(groups)):
                 pts = v[np.unique(f[bounds[c]:bounds[c + 1]])]
                 ctr = 0.5 * (pts.min(0) + pts.max(0))
@@ -99,7 +106,8 @@ class MeshSet:
                    cat("fpart", np.int64), cat("fcol", np.float64), cat("fcull", np.uint8), cat("edges", np.int64),
                    cat("opp", np.int64),
                    np.array(acc["cf"] + [nf], np.int64), np.array(acc["ce"] + [ne], np.int64),
-                   np.array(acc["cl"], np.int64), np.array(acc["cc"], np.float64), np.array(acc["cr"], np.float64))
+                   np.array(acc["cl"], np.int64), np.array(acc["cc"], np.float64), np.array(acc["cr"], np.float64),
+                   cat("fe", np.int64), cat("fes", np.int8))
 
     def visible_chunks(self, Tcl: np.ndarray, K: np.ndarray, H: int, W: int) -> np.ndarray:
         """Chunks whose bounding sphere may reach the H x W crop of intrinsics K (Tcl: (L, 3, 4) camera <- link)."""
@@ -126,6 +134,22 @@ def _kd_split(pts: np.ndarray, idx: np.ndarray, leaf: int) -> list:
     order = idx[np.argsort(p[:, ax], kind="stable")]
     h = len(order) // 2
     return _kd_split(pts, order[:h], leaf) + _kd_split(pts, order[h:], leaf)
+
+
+def _face_edges(faces: np.ndarray, edges: np.ndarray):
+    """For each triangle's edge from vertex k to k + 1: its index in ``edges`` ((E, 2) sorted pairs that
+    hold every edge of ``faces``) and +1 / -1 where the triangle runs it from edges[e, 0] to edges[e, 1]
+    / the other way -> ((F, 3), (F, 3) int8)."""
+    a = faces.reshape(-1)
+    b = faces[:, [1, 2, 0]].reshape(-1)
+    n = int(max(faces.max(), edges.max())) + 1
+    key = np.minimum(a, b) * n + np.maximum(a, b)
+    ekey = edges[:, 0] * n + edges[:, 1]
+    order = np.argsort(ekey, kind="stable")
+    pos = np.minimum(np.searchsorted(ekey[order], key), len(order) - 1)
+    if np.any(ekey[order][pos] != key):
+        raise ValueError("a triangle edge is missing from the edge list")
+    return order[pos].reshape(-1, 3), np.where(a < b, 1, -1).astype(np.int8).reshape(-1, 3)
 
 
 def _edges_with_opposites(faces: np.ndarray):
@@ -162,6 +186,8 @@ class MeshRenderer:
         self.backend = "mesh"
         self._memo = None
         self._gn_scratch = {}     # (H, W) -> Gauss-Newton scratch buffers, kept zero between calls
+        self._fill_scratch = {}   # (H, W) -> winding-fill accumulator, kept zero between calls
+        self._chain = None        # face signs and chain buffers of the silhouette fill
         self._drawn = {}          # the last two silhouettes gauss_newton drew: (state, K, H, W) -> pose and raster
         if meshes is None:
             self._cull_open_links()
@@ -225,12 +251,28 @@ class MeshRenderer:
         return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
 
     def _raster(self, uvz, vis, H, W, full):
-        S = self.S
-        buf = np.zeros((H * S, W * S), np.uint8)
-        zbuf = np.zeros((H * S, W * S) if full else (1, 1))
-        fbuf = np.zeros((H * S, W * S) if full else (1, 1), np.int64)
-        mk.raster(uvz, self.meshes.faces, self.meshes.face_cull, self.meshes.chunk_faces, vis, H, W, S, full, buf,
-                  zbuf, fbuf)
+        """Cells covered (and with ``full`` their depth and nearest triangle) and pixel coverage.  The
+        silhouette alone is filled from the outline of the drawn triangles (:func:`mk.winding_fill`):
+        the same cells as drawing every triangle, at about half the cost."""
+        S, ms = self.S, self.meshes
+        if full:
+            buf = np.zeros((H * S, W * S), np.uint8)
+            zbuf, fbuf = np.zeros((H * S, W * S)), np.zeros((H * S, W * S), np.int64)
+            mk.raster(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, H, W, S, True, buf, zbuf, fbuf)
+        else:
+            buf = np.empty((H * S, W * S), np.uint8)
+            zbuf = fbuf = None
+            if self._chain is None:
+                self._chain = (np.zeros(len(ms.faces), np.int8), np.zeros(len(ms.edges), np.int32),
+                               np.empty(len(ms.edges), np.int64), np.empty(len(ms.edges), np.int64))
+            w, coef, ce, cc = self._chain
+            scratch = self._fill_scratch.get((H, W))
+            if scratch is None:
+                scratch = self._fill_scratch[(H, W)] = (np.zeros((H * S, W * S), np.int32),
+                                                        np.empty((H * S, 2), np.int64))
+            mk.face_signs(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, S, w)
+            n = mk.contour_chain(w, ms.face_edge, ms.face_edge_sign, coef, ce, cc)
+            mk.winding_fill(uvz, ms.edges, ce, cc, n, H, W, S, *scratch, buf)
         cov = np.zeros((H, W))
         mk.coverage(buf, H, W, S, cov)
         return buf, zbuf, fbuf, cov
