@@ -13,7 +13,7 @@ from surgipose.geometry import axis_angle_to_matrix
 from surgipose.render import _mesh_kernels as mk
 from surgipose.render.base import RenderSettings
 from surgipose.render.fit import get_primitives, mesh_mask, random_views
-from surgipose.render.mesh import MeshRenderer, MeshSet, _edges_with_opposites, signed_distance
+from surgipose.render.mesh import MeshRenderer, MeshSet, _edge_faces, _edges_with_opposites, _face_edges, signed_distance
 from surgipose.render.primitives import PrimitiveRenderer
 
 SIL = RenderSettings(want_parts=False, want_rgb=False, want_depth=False)
@@ -55,7 +55,11 @@ def _shape_area(V, F, t, S, K, H, grad=False):
     tw = np.zeros((1, 9, 6))
     tw[0, 3:6, 3:6] = np.eye(3)
     pix, Js, geo = np.empty(200000, np.int64), np.empty((200000, 9)), np.empty((200000, 5))
-    n = mk.edge_samples(uvz, X, vl, E, O, np.array([0, len(E)]), one, buf, H, H, S, K[0, 0], K[1, 1], tw, pix, Js, geo)
+    fe, fes = _face_edges(F, E)
+    w, fs = np.empty(len(F), np.int8), np.empty(len(F), np.int8)
+    mk.face_signs(uvz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, S, w, fs)
+    n = mk.edge_samples(uvz, X, vl, E, O, fs, *_edge_faces(fe, fes, len(E)), np.array([0, len(E)]), one, buf, H, H, S,
+                        K[0, 0], K[1, 1], tw, pix, Js, geo)
     return cov.sum(), Js[:n, 3:6].sum(0)
 
 
@@ -111,11 +115,19 @@ def _drawn_cells(r, uvz, vis, H):
     return buf
 
 
-def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, mesh):
+@pytest.mark.parametrize("which", ["builtin", "dvrk_model"])
+def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, mesh, which):
     """The silhouette pass fills cells from the winding of the drawn triangles' boundary chain: the
     same cells as filling each triangle, with and without back-face culling, for crops that see the
     whole tool, part of it (chunks culled: the chain then runs along their seams) or that cut through
-    the camera plane (triangles behind it not drawn); the accumulator is left zero for the next call."""
+    the camera plane (triangles behind it not drawn); the accumulator is left zero for the next call.
+    The dvrk_model LND's CAD meshes add open, non-manifold and degenerate triangles."""
+    if which == "dvrk_model":
+        from conftest import LND_2026, need_shared
+        from surgipose.tool import load_tool
+
+        tool = load_tool(str(need_shared(LND_2026)))
+        mesh = MeshRenderer(tool)
     ms = mesh.meshes
     nocull = MeshRenderer(tool, MeshSet(**{**ms.__dict__, "face_cull": np.zeros_like(ms.face_cull)}))
     rng = np.random.default_rng(11)
@@ -130,10 +142,25 @@ def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, me
             X, uvz, tw, vis = r._pose(T, np.asarray(q, float), K, 64, 64)
             n_part += k % 3 == 1 and vis.sum() < len(vis)
             n_near += k % 3 == 2 and bool((uvz[:, 2] <= mk.ZNEAR).any())
-            buf, _, _, cov = r._raster(uvz, vis, 64, 64, False)
+            buf, _, _, cov, fs = r._raster(uvz, vis, 64, 64, False)
             ref = _drawn_cells(r, uvz, vis, 64)
             np.testing.assert_array_equal(buf, ref)
-            assert not r._fill_scratch[(64, 64)][0].any() and not r._chain[1].any()
+            assert not r._fill_scratch[(64, 64)][0].any() and not r._chain[0].any()
+            # the outline candidates' fold test from the area signs is the geometric one (opposite
+            # vertices on one side of the projected edge) on every manifold edge in front of the camera
+            # whose sides are not within rounding of 0; an edge of a degenerate triangle is a candidate
+            i, j, k1, k2 = ms.edges[:, 0], ms.edges[:, 1], ms.opp[:, 0], ms.opp[:, 1]
+            man = (k2 >= 0) & (uvz[i, 2] > mk.ZNEAR) & (uvz[j, 2] > mk.ZNEAR)
+            i, j, k1, k2 = i[man], j[man], k1[man], k2[man]
+            d = uvz[j, :2] - uvz[i, :2]
+            side = lambda k: d[:, 0] * (uvz[k, 1] - uvz[i, 1]) - d[:, 1] * (uvz[k, 0] - uvz[i, 0])
+            s1, s2 = side(k1), side(k2)
+            ef, efs = ms.edge_face[man], ms.edge_face_sign[man].astype(int)
+            folds_off = fs[ef[:, 0]].astype(int) * fs[ef[:, 1]] * efs[:, 0] * efs[:, 1] < 0
+            scale = np.abs(uvz[np.stack([i, j, k1, k2]), :2]).max(axis=(0, 2)) + 1.0
+            clear = np.minimum(np.abs(s1), np.abs(s2)) > 1e-9 * scale ** 2
+            np.testing.assert_array_equal((s1 * s2 < 0)[clear], folds_off[clear])
+            assert clear.sum() >= 0.99 * len(clear) and not folds_off[(fs[ef] == 0).any(1)].any()
     assert n_part > 4 and n_near > 4
     assert ms.face_edge.shape == ms.faces.shape      # every triangle edge is in the edge list (both ways)
     e = ms.edges[ms.face_edge]
@@ -363,11 +390,12 @@ def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh
     (so that :meth:`MeshRenderer._samples` retries), never as a silently truncated outline."""
     T, q, K = random_views(tool, 1, 96, seed=4)[0]
     X, uvz, tw, vis = mesh._pose(np.asarray(T), np.asarray(q), np.asarray(K), 96, 96)
-    buf = mesh._raster(uvz, vis, 96, 96, False)[0]
+    buf, _, _, _, fs = mesh._raster(uvz, vis, 96, 96, False)
+    ms = mesh.meshes
 
     def run(cap):
         pix, Js, geo = np.empty(cap, np.int64), np.empty((cap, 9)), np.empty((cap, 5))
-        n = mk.edge_samples(uvz, X, mesh.meshes.vlink, mesh.meshes.edges, mesh.meshes.opp, mesh.meshes.chunk_edges,
+        n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, ms.edge_face_sign, ms.chunk_edges,
                             vis, buf, 96, 96, mesh.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
         if n == cap:
             return None
@@ -385,7 +413,7 @@ def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh
         np.testing.assert_array_equal(a, b)
     assert run(n // 2) is None                                                # too small: reported
     # the renderer's own path gives that outline too (the caller's retry loop)
-    assert mesh._samples(uvz, X, tw, vis, buf, 96, 96, np.asarray(K))[0] == n
+    assert mesh._samples(uvz, X, tw, vis, buf, 96, 96, np.asarray(K), fs)[0] == n
 
 
 def test_footprint_holds_the_whole_silhouette(tool, mesh):

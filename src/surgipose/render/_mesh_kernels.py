@@ -162,28 +162,25 @@ def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zb
 
 
 @nb.njit(cache=True, parallel=True)
-def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w):
-    """``w`` (F,) int8: for each triangle :func:`raster` draws (those of the visible chunks in front of
-    z = ZNEAR, not degenerate, and facing the camera where culled) the sign of its projected area in
-    cell coordinates, +1 or -1; 0 for every other triangle."""
+def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w, fs):
+    """``fs`` (F,) int8: the sign of each triangle's projected area in its own vertex order (+1, -1; 0
+    where it is degenerate, below 1e-12 cell^2, so that its edges stay outline candidates);
+    ``w`` (F,) int8: that sign for each triangle :func:`raster` draws (those of the visible chunks in
+    front of z = ZNEAR, not degenerate, and facing the camera where culled), 0 for every other."""
     for c in nb.prange(len(vis)):
-        lo, hi = chunk_faces[c], chunk_faces[c + 1]
-        if not vis[c]:
-            for f in range(lo, hi):
-                w[f] = 0
-            continue
-        for f in range(lo, hi):
+        for f in range(chunk_faces[c], chunk_faces[c + 1]):
             i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-            w[f] = 0
-            if uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR:
-                continue
             x0, y0 = (uvz[i0, 0] + 0.5) * S - 0.5, (uvz[i0, 1] + 0.5) * S - 0.5
             x1, y1 = (uvz[i1, 0] + 0.5) * S - 0.5, (uvz[i1, 1] + 0.5) * S - 0.5
             x2, y2 = (uvz[i2, 0] + 0.5) * S - 0.5, (uvz[i2, 1] + 0.5) * S - 0.5
             area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-            if abs(area) < 1e-12 or (face_cull[f] and area > 0):
+            sg = 0 if abs(area) < 1e-12 else (1 if area > 0 else -1)
+            fs[f] = sg
+            w[f] = 0
+            if (not vis[c] or uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR
+                    or sg == 0 or (face_cull[f] and area > 0)):
                 continue
-            w[f] = 1 if area > 0 else -1
+            w[f] = sg
 
 
 @nb.njit(cache=True)
@@ -301,10 +298,14 @@ def transform(verts, vlink, Tcl, K, X, uvz):
 
 
 @nb.njit(cache=True, parallel=True)
-def edge_samples(uvz, X, vlink, edges, opp, chunk_edges, vis, buf, H, W, S, fx, fy, tw, pix, Js, geo):
+def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, chunk_edges, vis, buf, H, W, S, fx, fy,
+                 tw, pix, Js, geo):
     """Outline samples (module docstring): for each, its pixel index y*W+x and Js (9,), the derivative
     of that pixel's coverage w.r.t. the increment x, from the per-link twists ``tw`` (L, 9, 6):
     dX/dx_c = omega_c x X + v_c, and geo (5,): its point u, v, outward normal and length ds.
+    A manifold edge (``opp``) is a candidate where its two triangles (``edge_face``, running it as
+    ``edge_face_sign`` says) fold to one side of it: from their projected-area signs ``fs``
+    (:func:`face_signs`), before any of its vertices is read.
     Writes up to len(pix) samples and returns their number (len(pix) when they did not fit).  The
     edges are processed in NBLOCK parallel blocks, each into its own share of the output, then packed
     in block order (so the result does not depend on the thread count)."""
@@ -313,8 +314,8 @@ def edge_samples(uvz, X, vlink, edges, opp, chunk_edges, vis, buf, H, W, S, fx, 
     step = (len(idx) + NBLOCK - 1) // NBLOCK
     counts = np.zeros(NBLOCK, np.int64)
     for b in nb.prange(NBLOCK):
-        counts[b] = _edge_range(uvz, X, vlink, edges, opp, idx, b * step, min(len(idx), (b + 1) * step), buf, H, W,
-                                S, fx, fy, tw, pix, Js, geo, b * cap, cap)
+        counts[b] = _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, idx, b * step,
+                                min(len(idx), (b + 1) * step), buf, H, W, S, fx, fy, tw, pix, Js, geo, b * cap, cap)
     n = 0
     for b in range(NBLOCK):
         if counts[b] >= cap:
@@ -329,13 +330,21 @@ def edge_samples(uvz, X, vlink, edges, opp, chunk_edges, vis, buf, H, W, S, fx, 
 
 
 @nb.njit(cache=True)
-def _edge_range(uvz, X, vlink, edges, opp, idx, lo_e, hi_e, buf, H, W, S, fx, fy, tw, pix, Js, geo, base, cap):
+def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, idx, lo_e, hi_e, buf, H, W, S, fx, fy,
+                tw, pix, Js, geo, base, cap):
     """Outline samples of the edges idx[lo_e:hi_e], written from index ``base``; returns their number
     (``cap`` when they did not fit)."""
     n = 0
     eps = 1.0 / S
     for ii in range(lo_e, hi_e):
         e = idx[ii]
+        # manifold edge: an outline candidate only if both triangles fold to one side of it, i.e. the
+        # opposite vertices are not on opposite sides: sign(A_1) sign(A_2) s_1 s_2 >= 0, where A_k is the
+        # area of triangle k in its own order and s_k = +-1 says which way it runs the edge (a
+        # degenerate triangle, sign 0, keeps it a candidate)
+        if opp[e, 1] >= 0 and (fs[edge_face[e, 0]] * fs[edge_face[e, 1]]
+                               * edge_face_sign[e, 0] * edge_face_sign[e, 1]) < 0:
+            continue
         i, j = edges[e, 0], edges[e, 1]
         za, zb = uvz[i, 2], uvz[j, 2]
         if za <= ZNEAR or zb <= ZNEAR:
@@ -344,12 +353,6 @@ def _edge_range(uvz, X, vlink, edges, opp, idx, lo_e, hi_e, buf, H, W, S, fx, fy
         if (ua < -1 and ub < -1) or (vA < -1 and vB < -1) or (ua > W and ub > W) or (vA > H and vB > H):
             continue
         dx, dy = ub - ua, vB - vA
-        k1, k2 = opp[e, 0], opp[e, 1]
-        if k2 >= 0:          # manifold edge: an outline candidate only if both triangles fold to one side
-            s1 = dx * (uvz[k1, 1] - vA) - dy * (uvz[k1, 0] - ua)
-            s2 = dx * (uvz[k2, 1] - vA) - dy * (uvz[k2, 0] - ua)
-            if s1 * s2 < 0:
-                continue
         L = math.sqrt(dx * dx + dy * dy)
         if L < 1e-9:
             continue

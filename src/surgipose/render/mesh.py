@@ -55,6 +55,8 @@ class MeshSet:
     chunk_radius: np.ndarray  # (C,)
     face_edge: np.ndarray     # (F, 3) the edge from vertex k to vertex k + 1 of each triangle
     face_edge_sign: np.ndarray  # (F, 3) int8: +1 where that runs edges[e, 0] -> edges[e, 1], -1 the other way
+    edge_face: np.ndarray     # (E, 2) the two triangles of a manifold edge (-1: none)
+    edge_face_sign: np.ndarray  # (E, 2) int8: +1 where that triangle runs edges[e, 0] -> edges[e, 1]
 
     @classmethod
     def from_model(cls, model: ToolModel, max_faces: int | None = 6000, chunk: int = 256) -> "MeshSet":
@@ -63,7 +65,7 @@ class MeshSet:
         grouped into spatial chunks of at most ``chunk`` triangles, culled as a whole when their
         bounding sphere is outside the crop (most of a long shaft is)."""
         acc = {k: [] for k in ("verts", "vlink", "faces", "fpart", "fcol", "fcull", "edges", "opp", "cf", "ce", "cl",
-                               "cc", "cr", "fe", "fes")}
+                               "cc", "cr", "fe", "fes", "ef", "efs")}
         nv = nf = ne = 0
         links = list(model.geometry_links)
         for li, ln in enumerate(links):
@@ -82,8 +84,11 @@ class MeshSet:
             order = np.argsort(ec, kind="stable")
             e, o, ec = e[order], o[order], ec[order]
             fe, fes = _face_edges(f, e)
+            ef, efs = _edge_faces(fe, fes, len(e))
             acc["fe"].append(fe + ne)
             acc["fes"].append(fes)
+            acc["ef"].append(np.where(ef >= 0, ef + nf, -1))
+            acc["efs"].append(efs)
             for c in range(len(groups)):
                 pts = v[np.unique(f[bounds[c]:bounds[c + 1]])]
                 ctr = 0.5 * (pts.min(0) + pts.max(0))
@@ -107,7 +112,7 @@ class MeshSet:
                    cat("opp", np.int64),
                    np.array(acc["cf"] + [nf], np.int64), np.array(acc["ce"] + [ne], np.int64),
                    np.array(acc["cl"], np.int64), np.array(acc["cc"], np.float64), np.array(acc["cr"], np.float64),
-                   cat("fe", np.int64), cat("fes", np.int8))
+                   cat("fe", np.int64), cat("fes", np.int8), cat("ef", np.int64), cat("efs", np.int8))
 
     def visible_chunks(self, Tcl: np.ndarray, K: np.ndarray, H: int, W: int) -> np.ndarray:
         """Chunks whose bounding sphere may reach the H x W crop of intrinsics K (Tcl: (L, 3, 4) camera <- link)."""
@@ -152,6 +157,22 @@ def _face_edges(faces: np.ndarray, edges: np.ndarray):
     return order[pos].reshape(-1, 3), np.where(a < b, 1, -1).astype(np.int8).reshape(-1, 3)
 
 
+def _edge_faces(face_edge: np.ndarray, face_edge_sign: np.ndarray, n_edges: int):
+    """The first two triangles of each edge and the way each runs it (:func:`_face_edges`) ->
+    ((E, 2) triangle indices, -1 where there is none; (E, 2) int8 signs, 0 there)."""
+    flat = face_edge.reshape(-1)
+    order = np.argsort(flat, kind="stable")
+    start = np.searchsorted(flat[order], np.arange(n_edges))
+    count = np.bincount(flat, minlength=n_edges)
+    ef, efs = np.full((n_edges, 2), -1, np.int64), np.zeros((n_edges, 2), np.int8)
+    for k in range(2):
+        has = count > k
+        at = order[start[has] + k]
+        ef[has, k] = at // 3
+        efs[has, k] = face_edge_sign.reshape(-1)[at]
+    return ef, efs
+
+
 def _edges_with_opposites(faces: np.ndarray):
     """Unique undirected edges of a triangle list, the opposite vertex in (up to) two triangles and
     the index of one triangle of each edge."""
@@ -187,7 +208,7 @@ class MeshRenderer:
         self._memo = None
         self._gn_scratch = {}     # (H, W) -> Gauss-Newton scratch buffers, kept zero between calls
         self._fill_scratch = {}   # (H, W) -> winding-fill accumulator, kept zero between calls
-        self._chain = None        # face signs and chain buffers of the silhouette fill
+        self._chain = None        # chain buffers of the silhouette fill
         self._drawn = {}          # the last two silhouettes gauss_newton drew: (state, K, H, W) -> pose and raster
         if meshes is None:
             self._cull_open_links()
@@ -251,10 +272,13 @@ class MeshRenderer:
         return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
 
     def _raster(self, uvz, vis, H, W, full):
-        """Cells covered (and with ``full`` their depth and nearest triangle) and pixel coverage.  The
-        silhouette alone is filled from the outline of the drawn triangles (:func:`mk.winding_fill`):
-        the same cells as drawing every triangle, at about half the cost."""
+        """-> (cells covered, with ``full`` their depth and nearest triangle (else None), pixel
+        coverage, the triangles' projected-area signs for :meth:`_samples`).  The silhouette alone is
+        filled from the outline of the drawn triangles (:func:`mk.winding_fill`): the same cells as
+        drawing every triangle, at about half the cost."""
         S, ms = self.S, self.meshes
+        w, fs = np.empty(len(ms.faces), np.int8), np.empty(len(ms.faces), np.int8)
+        mk.face_signs(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, S, w, fs)
         if full:
             buf = np.zeros((H * S, W * S), np.uint8)
             zbuf, fbuf = np.zeros((H * S, W * S)), np.zeros((H * S, W * S), np.int64)
@@ -263,28 +287,30 @@ class MeshRenderer:
             buf = np.empty((H * S, W * S), np.uint8)
             zbuf = fbuf = None
             if self._chain is None:
-                self._chain = (np.zeros(len(ms.faces), np.int8), np.zeros(len(ms.edges), np.int32),
-                               np.empty(len(ms.edges), np.int64), np.empty(len(ms.edges), np.int64))
-            w, coef, ce, cc = self._chain
+                self._chain = (np.zeros(len(ms.edges), np.int32), np.empty(len(ms.edges), np.int64),
+                               np.empty(len(ms.edges), np.int64))
+            coef, ce, cc = self._chain
             scratch = self._fill_scratch.get((H, W))
             if scratch is None:
                 scratch = self._fill_scratch[(H, W)] = (np.zeros((H * S, W * S), np.int32),
                                                         np.empty((H * S, 2), np.int64))
-            mk.face_signs(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, S, w)
             n = mk.contour_chain(w, ms.face_edge, ms.face_edge_sign, coef, ce, cc)
             mk.winding_fill(uvz, ms.edges, ce, cc, n, H, W, S, *scratch, buf)
         cov = np.zeros((H, W))
         mk.coverage(buf, H, W, S, cov)
-        return buf, zbuf, fbuf, cov
+        return buf, zbuf, fbuf, cov, fs
 
-    def _samples(self, uvz, X, tw, vis, buf, H, W, K):
+    def _samples(self, uvz, X, tw, vis, buf, H, W, K, fs):
+        """Outline samples (:func:`mk.edge_samples`) of the state drawn into ``buf`` (``fs``: its
+        triangles' area signs, from :meth:`_raster`)."""
         cap = 64 * (H + W) * self.S
+        ms = self.meshes
         while True:
             pix = np.empty(cap, np.int64)
             Js = np.empty((cap, 9))
             geo = np.empty((cap, 5))
-            n = mk.edge_samples(uvz, X, self.meshes.vlink, self.meshes.edges, self.meshes.opp, self.meshes.chunk_edges,
-                                vis, buf, H, W, self.S,
+            n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, ms.edge_face_sign,
+                                ms.chunk_edges, vis, buf, H, W, self.S,
                                 float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
             if n < cap:
                 return n, pix, Js, geo
@@ -336,17 +362,17 @@ class MeshRenderer:
         drawn = self._drawn.get(key)    # the same state drawn again (a start scored, then refined from)
         if drawn is None:
             X, uvz, tw, vis = self._pose(T0, q0, K, H, W)
-            buf, _, _, cov = self._raster(uvz, vis, H, W, False)
+            buf, _, _, cov, fs = self._raster(uvz, vis, H, W, False)
             if len(self._drawn) >= 2:
                 self._drawn.pop(next(iter(self._drawn)))
-            self._drawn[key] = (X, uvz, tw, vis, buf, cov)
+            self._drawn[key] = (X, uvz, tw, vis, buf, cov, fs)
         else:
-            X, uvz, tw, vis, buf, cov = drawn
+            X, uvz, tw, vis, buf, cov, fs = drawn
             cov = cov.copy()
         JtJ, Jtr = np.zeros((9, 9)), np.zeros(9)
         valid = np.ascontiguousarray(valid, dtype=float)
         if want_j or w_contour > 0:
-            n, pix, Js, geo = self._samples(uvz, X, tw, vis, buf, H, W, K)
+            n, pix, Js, geo = self._samples(uvz, X, tw, vis, buf, H, W, K, fs)
         else:
             n, pix, Js, geo = 0, np.zeros(1, np.int64), np.zeros((1, 9)), np.zeros((1, 5))
         scratch = self._gn_scratch.get((H, W))     # zero between calls (the kernel resets what it touches)
@@ -446,7 +472,7 @@ class _MeshRenderFn(torch.autograd.Function):
         saved = []
         for b in range(B):
             X, uvz, tw, vis = r._pose(Tn[b], qn[b], Kn[b], H, W)
-            buf, zbuf, fbuf, alpha[b] = r._raster(uvz, vis, H, W, full)
+            buf, zbuf, fbuf, alpha[b], fs = r._raster(uvz, vis, H, W, full)
             if full:
                 pa, rg, de = np.zeros((len(PARTS), H, W)), np.zeros((H, W, 3)), np.zeros((H, W))
                 mk.resolve(buf, zbuf, fbuf, r.meshes.face_part, r._face_rgb(X), H, W, r.S, pa, rg, de)
@@ -457,7 +483,7 @@ class _MeshRenderFn(torch.autograd.Function):
                 if want_depth:
                     depth[b] = de
             if need_grad:
-                saved.append(r._samples(uvz, X, tw, vis, buf, H, W, Kn[b]))
+                saved.append(r._samples(uvz, X, tw, vis, buf, H, W, Kn[b], fs))
         ctx.saved = saved
         ctx.geo = (Tn[:, :3, :3], T.dtype, T.device)
         out = lambda x: torch.from_numpy(x).to(dtype=T.dtype, device=T.device)
