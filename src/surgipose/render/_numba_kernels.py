@@ -539,25 +539,37 @@ def _footprints(A, Bv, RA, RB, K, H, W, sigma, margin=None):
     or behind the camera, or not finite).  A perspective round cone lies inside the 2-D stadium of
     radius R around its projected axis: R is the largest projected sphere radius, widened for
     off-axis ellipse elongation (|p|^2 / z^2), plus ``margin`` px (default 10 sigma + 2 px)."""
-    r = np.maximum(RA, RB)
-    za, zb = A[..., 2], Bv[..., 2]
-    zmin = np.minimum(za, zb)
-    ok = zmin > r + 1e-4
-    fx, fy, cx, cy = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 2, None], K[:, 1, 2, None]
-    skew = K[:, 0, 1, None]
-    fp = np.zeros(A.shape[:2] + (6,))
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        fp[..., 0] = fx * A[..., 0] / za + skew * A[..., 1] / za + cx
-        fp[..., 1] = fy * A[..., 1] / za + cy
-        fp[..., 2] = fx * Bv[..., 0] / zb + skew * Bv[..., 1] / zb + cx
-        fp[..., 3] = fy * Bv[..., 1] / zb + cy
-        elong = np.maximum((A * A).sum(-1) / za**2, (Bv * Bv).sum(-1) / zb**2)
-        pad = 10.0 * sigma + 2.0 if margin is None else margin
-        fp[..., 4] = np.maximum(fx, fy) * r / np.maximum(zmin - r, 1e-9) * elong + pad
-    full = ~ok | ~np.isfinite(fp[..., :5]).all(-1) | (np.abs(fp[..., :4]) > 1e6).any(-1)
-    fp[full, :5] = 0.0
-    fp[..., 5] = full
+    shape = A.shape[:2]
+    fp = np.empty(shape + (6,))
+    c = lambda x, sh: np.ascontiguousarray(np.broadcast_to(x, sh), dtype=np.float64)
+    _footprints_kernel(c(A, shape + (3,)), c(Bv, shape + (3,)), c(RA, shape), c(RB, shape), c(K, (shape[0], 3, 3)),
+                       10.0 * sigma + 2.0 if margin is None else float(margin), fp)
     return fp
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _footprints_kernel(A, Bv, RA, RB, K, pad, fp):
+    for bi in range(A.shape[0]):
+        fx, fy, cx, cy, skew = K[bi, 0, 0], K[bi, 1, 1], K[bi, 0, 2], K[bi, 1, 2], K[bi, 0, 1]
+        for p in range(A.shape[1]):
+            r = max(RA[bi, p], RB[bi, p])
+            za, zb = A[bi, p, 2], Bv[bi, p, 2]
+            zmin = min(za, zb)
+            u0 = fx * A[bi, p, 0] / za + skew * A[bi, p, 1] / za + cx
+            v0 = fy * A[bi, p, 1] / za + cy
+            u1 = fx * Bv[bi, p, 0] / zb + skew * Bv[bi, p, 1] / zb + cx
+            v1 = fy * Bv[bi, p, 1] / zb + cy
+            na = A[bi, p, 0] * A[bi, p, 0] + A[bi, p, 1] * A[bi, p, 1] + A[bi, p, 2] * A[bi, p, 2]
+            nb_ = Bv[bi, p, 0] * Bv[bi, p, 0] + Bv[bi, p, 1] * Bv[bi, p, 1] + Bv[bi, p, 2] * Bv[bi, p, 2]
+            elong = max(na / (za * za), nb_ / (zb * zb))
+            R = max(fx, fy) * r / max(zmin - r, 1e-9) * elong + pad
+            full = (not zmin > r + 1e-4 or not (math.isfinite(u0) and math.isfinite(v0) and math.isfinite(u1)
+                                                and math.isfinite(v1) and math.isfinite(R))
+                    or abs(u0) > 1e6 or abs(v0) > 1e6 or abs(u1) > 1e6 or abs(v1) > 1e6)
+            if full:
+                u0 = v0 = u1 = v1 = R = 0.0
+            fp[bi, p, 0], fp[bi, p, 1], fp[bi, p, 2], fp[bi, p, 3], fp[bi, p, 4] = u0, v0, u1, v1, R
+            fp[bi, p, 5] = 1.0 if full else 0.0
 
 
 def tail_cut(sigma: float, tail: float):
@@ -667,6 +679,35 @@ def render_numba(a, b, ra, rb, K, f, color, part, H, W, sigma, tau):
                            int(H), int(W), sigma, tau)
 
 
+@nb.njit(cache=True)
+def _cone_ends(T_sl, li, a_l, b_l, R0, t0, tw, want_j, A, Bv, M):
+    """The primitives' end points in the camera frame, A / Bv (B, P, 3) = R0 (T_sl[li] (a | b)) + t0,
+    and with ``want_j`` their derivatives M (B, P, 6, 9) (rows 0-2: end a, 3-5: end b) w.r.t. the
+    increment x: omega_c x (R0 p) + v_c from the twists ``tw`` (B, L, 9, 6) of each primitive's link."""
+    for bi in range(A.shape[0]):
+        for p in range(A.shape[1]):
+            l = li[p]
+            for e in range(2):
+                src = a_l if e == 0 else b_l
+                # sums of three products in the order np.einsum adds them ((0 + 2) + 1): the same bits
+                s0, s1, s2 = src[p, 0], src[p, 1], src[p, 2]
+                p0 = (T_sl[bi, l, 0, 0] * s0 + T_sl[bi, l, 0, 2] * s2 + T_sl[bi, l, 0, 1] * s1) + T_sl[bi, l, 0, 3]
+                p1 = (T_sl[bi, l, 1, 0] * s0 + T_sl[bi, l, 1, 2] * s2 + T_sl[bi, l, 1, 1] * s1) + T_sl[bi, l, 1, 3]
+                p2 = (T_sl[bi, l, 2, 0] * s0 + T_sl[bi, l, 2, 2] * s2 + T_sl[bi, l, 2, 1] * s1) + T_sl[bi, l, 2, 3]
+                X0 = R0[bi, 0, 0] * p0 + R0[bi, 0, 2] * p2 + R0[bi, 0, 1] * p1
+                X1 = R0[bi, 1, 0] * p0 + R0[bi, 1, 2] * p2 + R0[bi, 1, 1] * p1
+                X2 = R0[bi, 2, 0] * p0 + R0[bi, 2, 2] * p2 + R0[bi, 2, 1] * p1
+                out = A if e == 0 else Bv
+                out[bi, p, 0], out[bi, p, 1], out[bi, p, 2] = X0 + t0[bi, 0], X1 + t0[bi, 1], X2 + t0[bi, 2]
+                if want_j:
+                    r = 3 * e
+                    for c in range(9):
+                        o0, o1, o2 = tw[bi, l, c, 0], tw[bi, l, c, 1], tw[bi, l, c, 2]
+                        M[bi, p, r, c] = o1 * X2 - o2 * X1 + tw[bi, l, c, 3]
+                        M[bi, p, r + 1, c] = o2 * X0 - o0 * X2 + tw[bi, l, c, 4]
+                        M[bi, p, r + 2, c] = o0 * X1 - o1 * X0 + tw[bi, l, c, 5]
+
+
 def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, tgt, valid, w_sil, w_rgb, want_j,
                       sigma, tau):
     """See :meth:`PrimitiveRenderer.gauss_newton`.  ``T0`` (B, 4, 4) and ``q0`` (B, 3): B states
@@ -674,16 +715,12 @@ def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, 
     nB = len(T0)
     T_sl, screws = model.fk_links_jac(q0, links)
     P = len(li)
-    M = np.zeros((nB, P, 6, 9))
-    Tp = T_sl[:, li]                                                   # (B, P, 4, 4)
-    R0, t0 = T0[:, :3, :3], T0[:, :3, 3]
-    p_s = np.einsum("bpij,epj->ebpi", Tp[..., :3, :3], np.stack([a_l, b_l])) + Tp[None, ..., :3, 3]   # shaft frame
-    ends = np.einsum("bij,ebpj->ebpi", R0, p_s) + t0[None, :, None]
-    if want_j:                                                # both ends' d X / d x in one pass
-        J = ToolModel.point_jacobians(R0, np.concatenate([p_s[0], p_s[1]], 1), screws, np.concatenate([li, li]))
-        M[:, :, 0:3], M[:, :, 3:6] = J[:, :P], J[:, P:]
-    A = np.ascontiguousarray(ends[0])
-    Bv = np.ascontiguousarray(ends[1])
+    R0, t0 = np.ascontiguousarray(T0[:, :3, :3]), np.ascontiguousarray(T0[:, :3, 3])
+    A, Bv, M = np.empty((nB, P, 3)), np.empty((nB, P, 3)), np.zeros((nB, P, 6, 9))
+    # both ends' d X / d x from the links' increment twists (in the kernel)
+    tw = ToolModel.increment_twists(R0, np.zeros((nB, 3)), screws, int(li.max()) + 1) if want_j \
+        else np.zeros((1, 1, 9, 6))
+    _cone_ends(np.ascontiguousarray(T_sl), li, a_l, b_l, R0, t0, tw, bool(want_j), A, Bv, M)
     H, W = mask.shape
     Kn = np.broadcast_to(K, (nB, 3, 3))
     RAb = np.ascontiguousarray(np.broadcast_to(RA, (nB, P)))

@@ -387,18 +387,6 @@ class ToolModel:
         return tw if batched else tw[0]
 
     @staticmethod
-    def point_jacobians(R0: np.ndarray, p_s: np.ndarray, screws, li: np.ndarray) -> np.ndarray:
-        """d X / d x (N, 3, 9) of points ``p_s`` (N, 3, shaft frame) fixed to links ``li`` (N,), from
-        :meth:`increment_twists` (with X = R0 p_s, the translation playing no part).  Batched:
-        ``R0`` (B, 3, 3), ``p_s`` (B, N, 3) -> (B, N, 3, 9)."""
-        batched = R0.ndim == 3
-        R0b, p_b = (R0, p_s) if batched else (R0[None], p_s[None])
-        tw = ToolModel.increment_twists(R0b, np.zeros((len(R0b), 3)), screws, int(li.max()) + 1)[:, li]   # (B, N, 9, 6)
-        X = np.einsum("bij,bnj->bni", R0b, p_b)
-        J = np.swapaxes(np_cross(tw[..., :3], X[:, :, None, :]) + tw[..., 3:], 2, 3)
-        return J if batched else J[0]
-
-    @staticmethod
     def point_grads_to_state(R: np.ndarray, p_s: np.ndarray, g: np.ndarray, screws, li: np.ndarray):
         """Chain rule for X = R p_s + t: camera-frame gradients ``g`` (B, N, 3) of points ``p_s``
         (B, N, 3, shaft frame) fixed to links ``li`` (N,) -> dL/dT_camera_shaft (B, 4, 4) and dL/dq (B, 3)."""
