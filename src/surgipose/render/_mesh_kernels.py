@@ -208,15 +208,15 @@ def contour_chain(w, face_edge, face_edge_sign, coef, out_e, out_c):
 
 
 @nb.njit(cache=True, parallel=True)
-def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf):
+def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
     """Fill ``buf`` (H*S, W*S) uint8 with the cells whose centre the chain (:func:`contour_chain`)
     winds around at least once, i.e. that at least one drawn triangle covers: the same cells as
     :func:`raster` draws (up to centres exactly on an outline edge), from the outline alone.  Each
     chain edge adds its coefficient to the cells right of where it crosses each cell row (rows
     half-open in y, so a vertex on a row counts once; crossings left of the crop count from column 0),
     then every row is summed from the left.  ``acc`` (H*S, W*S) int32 scratch, zero on entry and left
-    zero; ``span`` (H*S, 2) int64 scratch.  Parallel over NBLOCK bands of rows (each writes only its
-    own rows)."""
+    zero; ``span`` (H*S, 2) int64 scratch.  Also the pixel coverage ``cov`` (H, W), as :func:`coverage`.
+    Parallel over NBLOCK bands of whole pixel rows (each writes only its own rows)."""
     HS, WS = H * S, W * S
     rows = ((H + NBLOCK - 1) // NBLOCK) * S
     for b in nb.prange(NBLOCK):
@@ -260,12 +260,21 @@ def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf):
                 acc[y, x] = 0
                 buf[y, x] = 1 if s > 0 else 0
             buf[y, c1 + 1:] = 1 if s > 0 else 0
+        _coverage_rows(buf, r_lo // S, r_hi // S, W, S, cov)
 
 
 @nb.njit(cache=True, parallel=True)
 def coverage(buf, H, W, S, out):
+    """Pixel coverage ``out`` (H, W) = covered cells of ``buf`` / S^2."""
+    step = (H + NBLOCK - 1) // NBLOCK
+    for b in nb.prange(NBLOCK):
+        _coverage_rows(buf, b * step, min(H, (b + 1) * step), W, S, out)
+
+
+@nb.njit(cache=True)
+def _coverage_rows(buf, y0, y1, W, S, out):
     inv = 1.0 / (S * S)
-    for y in nb.prange(H):
+    for y in range(y0, y1):
         for x in range(W):
             c = 0
             for j in range(S):
@@ -290,11 +299,23 @@ def transform(verts, vlink, Tcl, K, X, uvz):
         l = vlink[k]
         for r in range(3):
             X[k, r] = Tcl[l, r, 0] * verts[k, 0] + Tcl[l, r, 1] * verts[k, 1] + Tcl[l, r, 2] * verts[k, 2] + Tcl[l, r, 3]
-        z = X[k, 2]
-        iz = 1.0 / z if abs(z) > 1e-12 else 1e12
-        uvz[k, 0] = (K[0, 0] * X[k, 0] + K[0, 1] * X[k, 1]) * iz + K[0, 2]
-        uvz[k, 1] = K[1, 1] * X[k, 1] * iz + K[1, 2]
-        uvz[k, 2] = z
+        _project(X, K, k, uvz)
+
+
+@nb.njit(cache=True, parallel=True)
+def project(X, K, uvz):
+    """The projections (u, v, z) of camera-frame vertices X with intrinsics K (as :func:`transform`)."""
+    for k in nb.prange(X.shape[0]):
+        _project(X, K, k, uvz)
+
+
+@nb.njit(cache=True, inline="always")
+def _project(X, K, k, uvz):
+    z = X[k, 2]
+    iz = 1.0 / z if abs(z) > 1e-12 else 1e12
+    uvz[k, 0] = (K[0, 0] * X[k, 0] + K[0, 1] * X[k, 1]) * iz + K[0, 2]
+    uvz[k, 1] = K[1, 1] * X[k, 1] * iz + K[1, 2]
+    uvz[k, 2] = z
 
 
 @nb.njit(cache=True, parallel=True)

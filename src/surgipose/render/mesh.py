@@ -244,16 +244,18 @@ class MeshRenderer:
         and which chunks may be seen in the H x W crop."""
         ms = self.meshes
         key = (T.tobytes(), q.tobytes())
+        uvz = np.empty((len(ms.verts), 3))
+        K = np.ascontiguousarray(K, dtype=float)
         if self._memo is not None and self._memo[0] == key:     # the other crop of the same state
-            T_sl, tw = self._memo[1]
+            Tcl, tw, X = self._memo[1]
+            mk.project(X, K, uvz)
         else:
             T_sl, screws = self.model.fk_links_jac(q[None], ms.links)
             tw = ToolModel.increment_twists(T[:3, :3], T[:3, 3], screws, len(ms.links))
-            self._memo = (key, (T_sl, tw))
-        Tcl = np.ascontiguousarray((T @ T_sl[0])[:, :3, :])
-        X = np.empty((len(ms.verts), 3))
-        uvz = np.empty_like(X)
-        mk.transform(ms.verts, ms.vlink, Tcl, np.ascontiguousarray(K), X, uvz)
+            Tcl = np.ascontiguousarray((T @ T_sl[0])[:, :3, :])
+            X = np.empty((len(ms.verts), 3))
+            mk.transform(ms.verts, ms.vlink, Tcl, K, X, uvz)
+            self._memo = (key, (Tcl, tw, X))      # X is only read (never written) by its users
         return X, uvz, tw, ms.visible_chunks(Tcl, K, H, W)
 
     def footprint(self, T_camera_shaft, q, K, H: int, W: int):
@@ -295,9 +297,11 @@ class MeshRenderer:
                 scratch = self._fill_scratch[(H, W)] = (np.zeros((H * S, W * S), np.int32),
                                                         np.empty((H * S, 2), np.int64))
             n = mk.contour_chain(w, ms.face_edge, ms.face_edge_sign, coef, ce, cc)
-            mk.winding_fill(uvz, ms.edges, ce, cc, n, H, W, S, *scratch, buf)
-        cov = np.zeros((H, W))
-        mk.coverage(buf, H, W, S, cov)
+            cov = np.empty((H, W))
+            mk.winding_fill(uvz, ms.edges, ce, cc, n, H, W, S, *scratch, buf, cov)
+        if full:
+            cov = np.empty((H, W))
+            mk.coverage(buf, H, W, S, cov)
         return buf, zbuf, fbuf, cov, fs
 
     def _samples(self, uvz, X, tw, vis, buf, H, W, K, fs):
