@@ -95,7 +95,12 @@ def main():
             with torch.no_grad():
                 mesh.render(Tt, qt, Kt, (S, S), sil)
 
-        gn = timeit(lambda: mesh.gauss_newton(T, q, K, tgt, None, valid, 0.01, 0.0, True), a.reps)
+        def gn_pass():       # a new state each time, as in an LM iteration (not the last two states' cached draws)
+            mesh._drawn.clear()
+            mesh._memo = None
+            mesh.gauss_newton(T, q, K, tgt, None, valid, 0.01, 0.0, True)
+
+        gn = timeit(gn_pass, a.reps)
         print(f"{'mesh':<8} {S:>4}² {gn:>11.2f} {timeit(fb, a.reps):>11.2f} {timeit(fo, a.reps):>8.2f}")
 
 if __name__ == "__main__":
