@@ -92,9 +92,10 @@ def raster(uvz, faces, face_cull, chunk_faces, vis, H, W, S, full, buf, zbuf, fb
     """Fill ``buf`` (H*S, W*S) uint8 with the union of the triangles of the visible chunks; with
     ``full`` also the nearest depth ``zbuf`` and the index of the nearest triangle ``fbuf`` per cell.
     Triangles with ``face_cull`` set (closed, consistently wound meshes) are drawn only when they face
-    the camera: the front faces of a closed surface cover its whole silhouette.  The silhouette alone
-    is drawn by NBLOCK blocks of triangles in parallel (they only ever write 1s, so the order does
-    not matter); the z-buffered pass is serial."""
+    the camera: the front faces of a closed surface cover its whole silhouette.  The renderer draws
+    the z-buffered pass (serial); its silhouette is filled by :func:`winding_fill`, which the
+    silhouette alone drawn here (NBLOCK blocks of triangles in parallel: they only ever write 1s, so
+    the order does not matter) checks cell by cell in the tests."""
     idx = _chunk_range(chunk_faces, vis)
     if full:
         _raster_range(uvz, faces, face_cull, idx, 0, len(idx), H, W, S, True, buf, zbuf, fbuf)
