@@ -162,6 +162,11 @@ def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, me
             np.testing.assert_array_equal((s1 * s2 < 0)[clear], folds_off[clear])
             assert clear.sum() >= 0.99 * len(clear) and not folds_off[(fs[ef] == 0).any(1)].any()
     assert n_part > 4 and n_near > 4
+    T, q, K = random_views(tool, 1, 64, seed=32)[0]
+    T = np.array(T, float)
+    T[1, 3] = np.nan                                   # a broken state draws nothing (nor garbage rows)
+    X, uvz, tw, vis = mesh._pose(T, np.asarray(q, float), np.asarray(K, float), 64, 64)
+    assert not mesh._raster(uvz, vis, 64, 64, False)[0].any() and not _drawn_cells(mesh, uvz, vis, 64).any()
     assert ms.face_edge.shape == ms.faces.shape      # every triangle edge is in the edge list (both ways)
     e = ms.edges[ms.face_edge]
     a, b = ms.faces, ms.faces[:, [1, 2, 0]]

@@ -165,7 +165,7 @@ def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zb
 @nb.njit(cache=True, parallel=True)
 def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w, fs):
     """``fs`` (F,) int8: the sign of each triangle's projected area in its own vertex order (+1, -1; 0
-    where it is degenerate, below 1e-12 cell^2, so that its edges stay outline candidates);
+    where it is degenerate, below 1e-12 cell^2, or not finite, so that its edges stay outline candidates);
     ``w`` (F,) int8: that sign for each triangle :func:`raster` draws (those of the visible chunks in
     front of z = ZNEAR, not degenerate, and facing the camera where culled), 0 for every other."""
     for c in nb.prange(len(vis)):
@@ -175,7 +175,7 @@ def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w, fs):
             x1, y1 = (uvz[i1, 0] + 0.5) * S - 0.5, (uvz[i1, 1] + 0.5) * S - 0.5
             x2, y2 = (uvz[i2, 0] + 0.5) * S - 0.5, (uvz[i2, 1] + 0.5) * S - 0.5
             area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-            sg = 0 if abs(area) < 1e-12 else (1 if area > 0 else -1)
+            sg = 0 if not abs(area) >= 1e-12 or not math.isfinite(area) else (1 if area > 0 else -1)   # NaN: 0
             fs[f] = sg
             w[f] = 0
             if (not vis[c] or uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR
