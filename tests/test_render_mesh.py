@@ -147,20 +147,18 @@ def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, me
             np.testing.assert_array_equal(buf, ref)
             assert not r._fill_scratch[(64, 64)][0].any() and not r._chain[0].any()
             # the outline candidates' fold test from the area signs is the geometric one (opposite
-            # vertices on one side of the projected edge) on every manifold edge in front of the camera
-            # whose sides are not within rounding of 0; an edge of a degenerate triangle is a candidate
+            # vertices on one side of the projected edge, which the kernel computes where a sign is 0,
+            # not clear of rounding) on every manifold edge in front of the camera
             i, j, k1, k2 = ms.edges[:, 0], ms.edges[:, 1], ms.opp[:, 0], ms.opp[:, 1]
             man = (k2 >= 0) & (uvz[i, 2] > mk.ZNEAR) & (uvz[j, 2] > mk.ZNEAR)
             i, j, k1, k2 = i[man], j[man], k1[man], k2[man]
             d = uvz[j, :2] - uvz[i, :2]
             side = lambda k: d[:, 0] * (uvz[k, 1] - uvz[i, 1]) - d[:, 1] * (uvz[k, 0] - uvz[i, 0])
-            s1, s2 = side(k1), side(k2)
             ef, efs = ms.edge_face[man], ms.edge_face_sign[man].astype(int)
+            signed = (fs[ef] != 0).all(1)
             folds_off = fs[ef[:, 0]].astype(int) * fs[ef[:, 1]] * efs[:, 0] * efs[:, 1] < 0
-            scale = np.abs(uvz[np.stack([i, j, k1, k2]), :2]).max(axis=(0, 2)) + 1.0
-            clear = np.minimum(np.abs(s1), np.abs(s2)) > 1e-9 * scale ** 2
-            np.testing.assert_array_equal((s1 * s2 < 0)[clear], folds_off[clear])
-            assert clear.sum() >= 0.99 * len(clear) and not folds_off[(fs[ef] == 0).any(1)].any()
+            np.testing.assert_array_equal((side(k1) * side(k2) < 0)[signed], folds_off[signed])
+            assert signed.sum() >= 0.98 * len(signed)
     assert n_part > 4 and n_near > 4
     T, q, K = random_views(tool, 1, 64, seed=32)[0]
     T = np.array(T, float)

@@ -164,8 +164,9 @@ def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zb
 
 @nb.njit(cache=True, parallel=True)
 def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w, fs):
-    """``fs`` (F,) int8: the sign of each triangle's projected area in its own vertex order (+1, -1; 0
-    where it is degenerate, below 1e-12 cell^2, or not finite, so that its edges stay outline candidates);
+    """``fs`` (F,) int8: the sign of each triangle's projected area in its own vertex order (+1, -1) where
+    it is clear of rounding (|area| > 1e-10 (1 + max |coordinate|)^2 cell^2), else 0 (the outline
+    sampling then decides its edges' fold geometrically, as without the signs);
     ``w`` (F,) int8: that sign for each triangle :func:`raster` draws (those of the visible chunks in
     front of z = ZNEAR, not degenerate, and facing the camera where culled), 0 for every other."""
     for c in nb.prange(len(vis)):
@@ -175,13 +176,13 @@ def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w, fs):
             x1, y1 = (uvz[i1, 0] + 0.5) * S - 0.5, (uvz[i1, 1] + 0.5) * S - 0.5
             x2, y2 = (uvz[i2, 0] + 0.5) * S - 0.5, (uvz[i2, 1] + 0.5) * S - 0.5
             area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-            sg = 0 if not abs(area) >= 1e-12 or not math.isfinite(area) else (1 if area > 0 else -1)   # NaN: 0
-            fs[f] = sg
+            big = 1.0 + max(abs(x0), abs(y0), abs(x1), abs(y1), abs(x2), abs(y2))
+            fs[f] = 0 if not abs(area) > 1e-10 * big * big else (1 if area > 0 else -1)     # NaN: 0
             w[f] = 0
             if (not vis[c] or uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR
-                    or sg == 0 or (face_cull[f] and area > 0)):
+                    or not abs(area) >= 1e-12 or not math.isfinite(area) or (face_cull[f] and area > 0)):
                 continue
-            w[f] = sg
+            w[f] = 1 if area > 0 else -1
 
 
 @nb.njit(cache=True)
@@ -362,11 +363,15 @@ def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, idx, l
         e = idx[ii]
         # manifold edge: an outline candidate only if both triangles fold to one side of it, i.e. the
         # opposite vertices are not on opposite sides: sign(A_1) sign(A_2) s_1 s_2 >= 0, where A_k is the
-        # area of triangle k in its own order and s_k = +-1 says which way it runs the edge (a
-        # degenerate triangle, sign 0, keeps it a candidate)
-        if opp[e, 1] >= 0 and (fs[edge_face[e, 0]] * fs[edge_face[e, 1]]
-                               * edge_face_sign[e, 0] * edge_face_sign[e, 1]) < 0:
-            continue
+        # area of triangle k in its own order and s_k = +-1 says which way it runs the edge; where a
+        # sign is not clear of rounding (0), the opposite vertices are projected below instead
+        geometric = False
+        if opp[e, 1] >= 0:
+            g1, g2 = fs[edge_face[e, 0]], fs[edge_face[e, 1]]
+            if g1 == 0 or g2 == 0:
+                geometric = True
+            elif g1 * g2 * edge_face_sign[e, 0] * edge_face_sign[e, 1] < 0:
+                continue
         i, j = edges[e, 0], edges[e, 1]
         za, zb = uvz[i, 2], uvz[j, 2]
         if za <= ZNEAR or zb <= ZNEAR:
@@ -375,6 +380,12 @@ def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, idx, l
         if (ua < -1 and ub < -1) or (vA < -1 and vB < -1) or (ua > W and ub > W) or (vA > H and vB > H):
             continue
         dx, dy = ub - ua, vB - vA
+        if geometric:
+            k1, k2 = opp[e, 0], opp[e, 1]
+            s1 = dx * (uvz[k1, 1] - vA) - dy * (uvz[k1, 0] - ua)
+            s2 = dx * (uvz[k2, 1] - vA) - dy * (uvz[k2, 0] - ua)
+            if s1 * s2 < 0:
+                continue
         L = math.sqrt(dx * dx + dy * dy)
         if L < 1e-9:
             continue
