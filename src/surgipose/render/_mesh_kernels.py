@@ -165,7 +165,7 @@ def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zb
 @nb.njit(cache=True, parallel=True)
 def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w, fs):
     """``fs`` (F,) int8: the sign of each triangle's projected area in its own vertex order (+1, -1) where
-    it is clear of rounding (|area| > 1e-10 (1 + max |coordinate|)^2 cell^2), else 0 (the outline
+    it is clear of rounding (|area| > 1e-11 (1 + sum of |coordinates|)^2 cell^2), else 0 (the outline
     sampling then decides its edges' fold geometrically, as without the signs);
     ``w`` (F,) int8: that sign for each triangle :func:`raster` draws (those of the visible chunks in
     front of z = ZNEAR, not degenerate, and facing the camera where culled), 0 for every other."""
@@ -176,8 +176,8 @@ def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w, fs):
             x1, y1 = (uvz[i1, 0] + 0.5) * S - 0.5, (uvz[i1, 1] + 0.5) * S - 0.5
             x2, y2 = (uvz[i2, 0] + 0.5) * S - 0.5, (uvz[i2, 1] + 0.5) * S - 0.5
             area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-            big = 1.0 + max(abs(x0), abs(y0), abs(x1), abs(y1), abs(x2), abs(y2))
-            fs[f] = 0 if not abs(area) > 1e-10 * big * big else (1 if area > 0 else -1)     # NaN: 0
+            big = 1.0 + abs(x0) + abs(y0) + abs(x1) + abs(y1) + abs(x2) + abs(y2)
+            fs[f] = 0 if not abs(area) > 1e-11 * big * big else (1 if area > 0 else -1)     # NaN: 0
             w[f] = 0
             if (not vis[c] or uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR
                     or not abs(area) >= 1e-12 or not math.isfinite(area) or (face_cull[f] and area > 0)):
