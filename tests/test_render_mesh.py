@@ -46,8 +46,8 @@ def _shape_area(V, F, t, S, K, H, grad=False):
     mk.transform(V, vl, Tc, K, X, uvz)
     buf = np.zeros((H * S, H * S), np.uint8)
     one = np.ones(1, np.uint8)
-    mk.raster(uvz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, H, H, S, False, buf,
-              np.zeros((1, 1)), np.zeros((1, 1), np.int64))
+    mk.raster(uvz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, H, H, S, buf,
+              np.zeros((H * S, H * S)), np.zeros((H * S, H * S), np.int64))
     cov = np.zeros((H, H))
     mk.coverage(buf, H, H, S, cov)
     if not grad:
@@ -110,8 +110,9 @@ def _drawn_cells(r, uvz, vis, H):
     """Every drawn triangle filled (the z-buffer pass's raster, cell by cell)."""
     ms = r.meshes
     buf = np.zeros((H * r.S, H * r.S), np.uint8)
-    mk.raster(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, H, H, r.S, False, buf, np.zeros((1, 1)),
-              np.zeros((1, 1), np.int64))
+    cells = (H * r.S, H * r.S)
+    mk.raster(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, H, H, r.S, buf, np.zeros(cells),
+              np.zeros(cells, np.int64))
     return buf
 
 

@@ -287,7 +287,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 if status == "reinitialised" and cfg.backfill > 0 and cfg.method == "lm" and T is not None:
                     back = [(len(pending), idx, m)]
                 if status == "reinitialised" and cfg.twin_frames > 0 and T is not None:
-                    twin = _start_twin(renderer, model, camera, m, T, q, cfg, fine, mode)
+                    twin = _start_twin(renderer, model, camera, m, T, q, cfg, fine, mode, views=fv)
                     if twin is not None:
                         first = twin.pop("first")
                         twin["rows"].append((len(pending), ("reinitialised", *first)))
@@ -308,7 +308,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 if (twin["cost"] < cfg.twin_gain * twin["main"]         # the twin explains these frames better
                         and (usual is None                                    # and tracks well
                              or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"]))
-                        and not _twin_vetoed(renderer, fine, model, camera, m, prev, twin["prev"], cfg, stage)):
+                        and not _twin_vetoed(renderer, fine, model, camera, m, prev, twin["prev"], cfg, stage, views=fv)):
                     for k, tw in twin["rows"]:
                         _replace_row(model, pending[k], *tw[1:5])
                     prev, vel, search = twin["prev"], twin["vel"], twin["search"]
@@ -550,16 +550,17 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
             float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
 
 
-def _twin_vetoed(renderer, fine, model, camera, mask, main, twin, cfg: TrackConfig, stage) -> bool:
+def _twin_vetoed(renderer, fine, model, camera, mask, main, twin, cfg: TrackConfig, stage, views=None) -> bool:
     """Whether the main track's state (T, q) on this frame, refined to convergence, fits it better than
     the twin's refined the same way.  The tracked costs the twin is judged by come from a few LM
     iterations per frame, so they also measure how far each track lags the motion: with exact masks
     a lagging track in the right basin summed 30 % more than its twin (dvrk replay, whose true pose
-    fits 5-30 % better than its twin once converged)."""
+    fits 5-30 % better than its twin once converged).  ``views``: the frame's silhouette crops when
+    the caller has them."""
     if cfg.twin_polish_iters <= 0 or mask is None or main is None:
         return False
     t0 = time.perf_counter()
-    views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size)
+    views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
     lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4, w_prior_rot=0.0)
     costs = []
     for T, q in (main, twin):
@@ -573,11 +574,12 @@ def _twin_vetoed(renderer, fine, model, camera, mask, main, twin, cfg: TrackConf
     return costs[0] <= costs[1]
 
 
-def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode):
+def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode, views=None):
     """The roll twin of a re-initialised state, refined on the same frame like the state itself
-    (the search model's LM, then the same final step) -> the twin record the tracker follows, or None."""
+    (the search model's LM, then the same final step) -> the twin record the tracker follows, or None.
+    ``views``: the frame's silhouette crops when the caller has them."""
     T2, q2 = roll_twin(T, q)
-    views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size)
+    views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
     r = refine_lm(renderer, model, views[0], views[1], torch.tensor(T2), torch.tensor(q2), cfg.lm)
     if not r.ok[0]:
         return None

@@ -87,29 +87,16 @@ def _chunk_range(offsets, vis):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
-def raster(uvz, faces, face_cull, chunk_faces, vis, H, W, S, full, buf, zbuf, fbuf):
-    """Fill ``buf`` (H*S, W*S) uint8 with the union of the triangles of the visible chunks; with
-    ``full`` also the nearest depth ``zbuf`` and the index of the nearest triangle ``fbuf`` per cell.
-    Triangles with ``face_cull`` set (closed, consistently wound meshes) are drawn only when they face
-    the camera: the front faces of a closed surface cover its whole silhouette.  The renderer draws
-    the z-buffered pass (serial); its silhouette is filled by :func:`winding_fill`, which the
-    silhouette alone drawn here (NBLOCK blocks of triangles in parallel: they only ever write 1s, so
-    the order does not matter) checks cell by cell in the tests."""
-    idx = _chunk_range(chunk_faces, vis)
-    if full:
-        _raster_range(uvz, faces, face_cull, idx, 0, len(idx), H, W, S, True, buf, zbuf, fbuf)
-        return
-    step = (len(idx) + NBLOCK - 1) // NBLOCK
-    for b in nb.prange(NBLOCK):
-        _raster_range(uvz, faces, face_cull, idx, b * step, min(len(idx), (b + 1) * step), H, W, S, False, buf,
-                      zbuf, fbuf)
-
-
 @nb.njit(cache=True)
-def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zbuf, fbuf):
+def raster(uvz, faces, face_cull, chunk_faces, vis, H, W, S, buf, zbuf, fbuf):
+    """Fill ``buf`` (H*S, W*S) uint8 with the union of the triangles of the visible chunks, the
+    nearest depth ``zbuf`` and the index of the nearest triangle ``fbuf`` per cell (the pass for
+    parts, depth and colour; the silhouette alone is filled by :func:`winding_fill`, the same cells).
+    Triangles with ``face_cull`` set (closed, consistently wound meshes) are drawn only when they face
+    the camera: the front faces of a closed surface cover its whole silhouette."""
     HS, WS = H * S, W * S
-    for ii in range(lo_f, hi_f):
+    idx = _chunk_range(chunk_faces, vis)
+    for ii in range(len(idx)):
         f = idx[ii]
         i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
         if uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR:
@@ -134,9 +121,8 @@ def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zb
         k0, s0, c0 = _bound(A0, B0, C0)
         k1, s1, c1 = _bound(A1, B1, C1)
         k2, s2, c2 = _bound(A2, B2, C2)
-        if full:
-            iz0, iz1, iz2 = 1.0 / uvz[i0, 2], 1.0 / uvz[i1, 2], 1.0 / uvz[i2, 2]
-            inv = 1.0 / abs(area)
+        iz0, iz1, iz2 = 1.0 / uvz[i0, 2], 1.0 / uvz[i1, 2], 1.0 / uvz[i2, 2]
+        inv = 1.0 / abs(area)
         for y in range(ymin, ymax + 1):
             lo, hi = xmin, xmax
             empty = False
@@ -148,9 +134,6 @@ def _raster_range(uvz, faces, face_cull, idx, lo_f, hi_f, H, W, S, full, buf, zb
                 elif sl * y + ic < -1e-12:
                     empty = True
             if empty or lo > hi:
-                continue
-            if not full:
-                buf[y, lo:hi + 1] = 1
                 continue
             for x in range(lo, hi + 1):
                 b0 = (A0 * x + B0 * y + C0) * inv

@@ -207,8 +207,10 @@ class MeshRenderer:
         self.backend = "mesh"
         self._memo = None
         self._gn_scratch = {}     # (H, W) -> Gauss-Newton scratch buffers, kept zero between calls
-        self._fill_scratch = {}   # (H, W) -> winding-fill accumulator, kept zero between calls
-        self._chain = None        # chain buffers of the silhouette fill
+        self._fill_scratch = {}   # (H, W) -> winding-fill accumulator and row spans, accumulator kept zero
+        ms = self.meshes          # the silhouette fill's chain: coefficients (kept zero), edges, their coefficients
+        self._chain = (np.zeros(len(ms.edges), np.int32), np.empty(len(ms.edges), np.int64),
+                       np.empty(len(ms.edges), np.int64))
         self._drawn = {}          # the last two silhouettes gauss_newton drew: (state, K, H, W) -> pose and raster
         if meshes is None:
             self._cull_open_links()
@@ -284,13 +286,10 @@ class MeshRenderer:
         if full:
             buf = np.zeros((H * S, W * S), np.uint8)
             zbuf, fbuf = np.zeros((H * S, W * S)), np.zeros((H * S, W * S), np.int64)
-            mk.raster(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, H, W, S, True, buf, zbuf, fbuf)
+            mk.raster(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, H, W, S, buf, zbuf, fbuf)
         else:
             buf = np.empty((H * S, W * S), np.uint8)
             zbuf = fbuf = None
-            if self._chain is None:
-                self._chain = (np.zeros(len(ms.edges), np.int32), np.empty(len(ms.edges), np.int64),
-                               np.empty(len(ms.edges), np.int64))
             coef, ce, cc = self._chain
             scratch = self._fill_scratch.get((H, W))
             if scratch is None:
