@@ -57,8 +57,11 @@ def _shape_area(V, F, t, S, K, H, grad=False):
     pix, Js, geo = np.empty(200000, np.int64), np.empty((200000, 9)), np.empty((200000, 5))
     fe, fes = _face_edges(F, E)
     w, fs = np.empty(len(F), np.int8), np.empty(len(F), np.int8)
-    mk.face_signs(uvz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, S, w, fs)
-    n = mk.edge_samples(uvz, X, vl, E, O, fs, *_edge_faces(fe, fes, len(E)), np.array([0, len(E)]), one, buf, H, H, S,
+    xyz = np.empty((len(V), 3))
+    mk.cell_coords(uvz, S, xyz)
+    mk.face_signs(xyz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, w, fs)
+    ef, efs = _edge_faces(fe, fes, len(E))
+    n = mk.edge_samples(uvz, X, vl, E, O, fs, ef, mk.edge_folds(O, efs), np.arange(len(E)), buf, H, H, S,
                         K[0, 0], K[1, 1], tw, pix, Js, geo)
     return cov.sum(), Js[:n, 3:6].sum(0)
 
@@ -156,6 +159,8 @@ def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, me
             d = uvz[j, :2] - uvz[i, :2]
             side = lambda k: d[:, 0] * (uvz[k, 1] - uvz[i, 1]) - d[:, 1] * (uvz[k, 0] - uvz[i, 0])
             ef, efs = ms.edge_face[man], ms.edge_face_sign[man].astype(int)
+            np.testing.assert_array_equal(r._edge_fold[man], efs[:, 0] * efs[:, 1])   # what the kernel reads
+            assert not r._edge_fold[ms.opp[:, 1] < 0].any()
             signed = (fs[ef] != 0).all(1)
             folds_off = fs[ef[:, 0]].astype(int) * fs[ef[:, 1]] * efs[:, 0] * efs[:, 1] < 0
             np.testing.assert_array_equal((side(k1) * side(k2) < 0)[signed], folds_off[signed])
@@ -399,8 +404,9 @@ def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh
 
     def run(cap):
         pix, Js, geo = np.empty(cap, np.int64), np.empty((cap, 9)), np.empty((cap, 5))
-        n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, ms.edge_face_sign, ms.chunk_edges,
-                            vis, buf, 96, 96, mesh.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
+        n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, mk.edge_folds(ms.opp, ms.edge_face_sign),
+                            mk.chunk_items(ms.chunk_edges, vis), buf, 96, 96, mesh.S, float(K[0, 0]), float(K[1, 1]),
+                            tw, pix, Js, geo)
         if n == cap:
             return None
         order = np.lexsort((geo[:n, 1], geo[:n, 0]))

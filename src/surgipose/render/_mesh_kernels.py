@@ -146,26 +146,38 @@ def raster(uvz, faces, face_cull, chunk_faces, vis, H, W, S, buf, zbuf, fbuf):
 
 
 @nb.njit(cache=True, parallel=True)
-def face_signs(uvz, faces, face_cull, chunk_faces, vis, S, w, fs):
+def cell_coords(uvz, S, xyz):
+    """Vertices in supersampled cell coordinates: ``xyz`` (V, 3) = ((u + 0.5) S - 0.5, (v + 0.5) S - 0.5, z)
+    (cell centres at integers), made once per crop for :func:`face_signs` and :func:`winding_fill`."""
+    for k in nb.prange(uvz.shape[0]):
+        xyz[k, 0] = (uvz[k, 0] + 0.5) * S - 0.5
+        xyz[k, 1] = (uvz[k, 1] + 0.5) * S - 0.5
+        xyz[k, 2] = uvz[k, 2]
+
+
+@nb.njit(cache=True, parallel=True)
+def face_signs(xyz, faces, face_cull, chunk_faces, vis, w, fs):
     """``fs`` (F,) int8: the sign of each triangle's projected area in its own vertex order (+1, -1) where
     it is clear of rounding (|area| > 1e-11 (1 + sum of |coordinates|)^2 cell^2), else 0 (the outline
     sampling then decides its edges' fold geometrically, as without the signs);
     ``w`` (F,) int8: that sign for each triangle :func:`raster` draws (those of the visible chunks in
-    front of z = ZNEAR, not degenerate, and facing the camera where culled), 0 for every other."""
+    front of z = ZNEAR, not degenerate, and facing the camera where culled), 0 for every other.
+    ``xyz``: the vertices in cell coordinates (:func:`cell_coords`).  Branch-free selects per triangle."""
     for c in nb.prange(len(vis)):
+        vc = vis[c]
         for f in range(chunk_faces[c], chunk_faces[c + 1]):
             i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-            x0, y0 = (uvz[i0, 0] + 0.5) * S - 0.5, (uvz[i0, 1] + 0.5) * S - 0.5
-            x1, y1 = (uvz[i1, 0] + 0.5) * S - 0.5, (uvz[i1, 1] + 0.5) * S - 0.5
-            x2, y2 = (uvz[i2, 0] + 0.5) * S - 0.5, (uvz[i2, 1] + 0.5) * S - 0.5
+            x0, y0, z0 = xyz[i0, 0], xyz[i0, 1], xyz[i0, 2]
+            x1, y1, z1 = xyz[i1, 0], xyz[i1, 1], xyz[i1, 2]
+            x2, y2, z2 = xyz[i2, 0], xyz[i2, 1], xyz[i2, 2]
             area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
             big = 1.0 + abs(x0) + abs(y0) + abs(x1) + abs(y1) + abs(x2) + abs(y2)
-            fs[f] = 0 if not abs(area) > 1e-11 * big * big else (1 if area > 0 else -1)     # NaN: 0
-            w[f] = 0
-            if (not vis[c] or uvz[i0, 2] <= ZNEAR or uvz[i1, 2] <= ZNEAR or uvz[i2, 2] <= ZNEAR
-                    or not abs(area) >= 1e-12 or not math.isfinite(area) or (face_cull[f] and area > 0)):
-                continue
-            w[f] = 1 if area > 0 else -1
+            pos = area > 0
+            s = np.int8(1) if pos else np.int8(-1)
+            fs[f] = s if abs(area) > 1e-11 * big * big else np.int8(0)          # NaN: 0
+            drawn = (vc and z0 > ZNEAR and z1 > ZNEAR and z2 > ZNEAR and abs(area) >= 1e-12
+                     and math.isfinite(area) and not (face_cull[f] and pos))
+            w[f] = s if drawn else np.int8(0)
 
 
 @nb.njit(cache=True)
@@ -193,7 +205,7 @@ def contour_chain(w, face_edge, face_edge_sign, coef, out_e, out_c):
 
 
 @nb.njit(cache=True, parallel=True)
-def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
+def winding_fill(xyz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
     """Fill ``buf`` (H*S, W*S) uint8 with the cells whose centre the chain (:func:`contour_chain`)
     winds around at least once, i.e. that at least one drawn triangle covers: the same cells as
     :func:`raster` draws (up to centres exactly on an outline edge), from the outline alone.  Each
@@ -201,7 +213,8 @@ def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
     half-open in y, so a vertex on a row counts once; crossings left of the crop count from column 0),
     then every row is summed from the left.  ``acc`` (H*S, W*S) int32 scratch, zero on entry and left
     zero; ``span`` (H*S, 2) int64 scratch.  Also the pixel coverage ``cov`` (H, W), as :func:`coverage`.
-    Parallel over NBLOCK bands of whole pixel rows (each writes only its own rows)."""
+    ``xyz``: the vertices in cell coordinates (:func:`cell_coords`).  Parallel over NBLOCK bands of
+    whole pixel rows (each writes only its own rows)."""
     HS, WS = H * S, W * S
     rows = ((H + NBLOCK - 1) // NBLOCK) * S
     for b in nb.prange(NBLOCK):
@@ -213,7 +226,7 @@ def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
         for k in range(n):
             e = chain_e[k]
             i, j = edges[e, 0], edges[e, 1]
-            ya, yb = (uvz[i, 1] + 0.5) * S - 0.5, (uvz[j, 1] + 0.5) * S - 0.5
+            ya, yb = xyz[i, 1], xyz[j, 1]
             if ya == yb:
                 continue
             y0, y1 = (ya, yb) if ya < yb else (yb, ya)
@@ -221,7 +234,7 @@ def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
             hi = min(r_hi - 1, math.ceil(y1) - 1)
             if lo > hi:
                 continue
-            xa, xb = (uvz[i, 0] + 0.5) * S - 0.5, (uvz[j, 0] + 0.5) * S - 0.5
+            xa, xb = xyz[i, 0], xyz[j, 0]
             if xa >= WS - 1 and xb >= WS - 1:
                 continue
             val = -chain_c[k] if yb > ya else chain_c[k]
@@ -233,19 +246,49 @@ def winding_fill(uvz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
                     acc[y, col] += val
                     span[y, 0] = min(span[y, 0], col)
                     span[y, 1] = max(span[y, 1], col)
-        for y in range(r_lo, r_hi):
-            c0, c1 = span[y, 0], span[y, 1]
-            if c1 < 0:
-                buf[y, :] = 0
-                continue
-            buf[y, :c0] = 0
-            s = 0
-            for x in range(c0, c1 + 1):
-                s += acc[y, x]
-                acc[y, x] = 0
-                buf[y, x] = 1 if s > 0 else 0
-            buf[y, c1 + 1:] = 1 if s > 0 else 0
-        _coverage_rows(buf, r_lo // S, r_hi // S, W, S, cov)
+        # each row summed from the left where its crossings are: the covered runs set at once, and
+        # counted into the pixels' coverage (integer counts, then / S^2 as :func:`coverage`)
+        inv = 1.0 / (S * S)
+        cnt = np.zeros(W, np.int64)
+        for py in range(r_lo // S, r_hi // S):
+            for y in range(py * S, py * S + S):
+                c0, c1 = span[y, 0], span[y, 1]
+                if c1 < 0:
+                    buf[y, :] = 0
+                    continue
+                buf[y, :c0] = 0
+                s = 0
+                x0 = c0                          # start of the current run of equal winding
+                for x in range(c0, c1 + 1):
+                    a = acc[y, x]
+                    if a == 0:
+                        continue
+                    acc[y, x] = 0
+                    if x > x0:
+                        _fill_run(buf, cnt, y, x0, x, s > 0, S)
+                    s += a
+                    x0 = x
+                _fill_run(buf, cnt, y, x0, WS, s > 0, S)
+            for x in range(W):
+                cov[py, x] = cnt[x] * inv
+                cnt[x] = 0
+
+
+@nb.njit(cache=True, inline="always")
+def _fill_run(buf, cnt, y, a, b, on, S):
+    """Cells [a, b) of row y set to ``on``; covered cells counted into their pixels ``cnt``."""
+    if not on:
+        buf[y, a:b] = 0
+        return
+    buf[y, a:b] = 1
+    pa, pb = a // S, (b - 1) // S
+    if pa == pb:
+        cnt[pa] += b - a
+        return
+    cnt[pa] += (pa + 1) * S - a
+    for p in range(pa + 1, pb):
+        cnt[p] += S
+    cnt[pb] += b - pb * S
 
 
 @nb.njit(cache=True, parallel=True)
@@ -304,23 +347,22 @@ def _project(X, K, k, uvz):
 
 
 @nb.njit(cache=True, parallel=True)
-def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, chunk_edges, vis, buf, H, W, S, fx, fy,
-                 tw, pix, Js, geo):
-    """Outline samples (module docstring): for each, its pixel index y*W+x and Js (9,), the derivative
-    of that pixel's coverage w.r.t. the increment x, from the per-link twists ``tw`` (L, 9, 6):
-    dX/dx_c = omega_c x X + v_c, and geo (5,): its point u, v, outward normal and length ds.
-    A manifold edge (``opp``) is a candidate where its two triangles (``edge_face``, running it as
-    ``edge_face_sign`` says) fold to one side of it: from their projected-area signs ``fs``
-    (:func:`face_signs`), before any of its vertices is read.
+def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, idx, buf, H, W, S, fx, fy, tw, pix, Js, geo):
+    """Outline samples (module docstring) of the edges ``idx`` (those of the visible chunks,
+    :func:`chunk_items`): for each, its pixel index y*W+x and Js (9,), the derivative of that pixel's
+    coverage w.r.t. the increment x, from the per-link twists ``tw`` (L, 9, 6): dX/dx_c = omega_c x X
+    + v_c, and geo (5,): its point u, v, outward normal and length ds.
+    A manifold edge is a candidate where its two triangles (``edge_face``) fold to one side of it: from
+    their projected-area signs ``fs`` (:func:`face_signs`) and ``edge_fold`` (:func:`edge_folds`: the
+    product of the directions in which they run it; 0: not manifold), before any of its vertices is read.
     Writes up to len(pix) samples and returns their number (len(pix) when they did not fit).  The
     edges are processed in NBLOCK parallel blocks, each into its own share of the output, then packed
     in block order (so the result does not depend on the thread count)."""
-    idx = _chunk_range(chunk_edges, vis)
     cap = pix.shape[0] // NBLOCK
     step = (len(idx) + NBLOCK - 1) // NBLOCK
     counts = np.zeros(NBLOCK, np.int64)
     for b in nb.prange(NBLOCK):
-        counts[b] = _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, idx, b * step,
+        counts[b] = _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, idx, b * step,
                                 min(len(idx), (b + 1) * step), buf, H, W, S, fx, fy, tw, pix, Js, geo, b * cap, cap)
     n = 0
     for b in range(NBLOCK):
@@ -335,8 +377,20 @@ def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, chunk
     return n
 
 
+def edge_folds(opp, edge_face_sign):
+    """(E,) int8 for :func:`edge_samples`: edge_face_sign[e, 0] * edge_face_sign[e, 1] of each manifold
+    edge (opp[e, 1] >= 0), 0 for open and non-manifold edges."""
+    prod = edge_face_sign[:, 0].astype(np.int8) * edge_face_sign[:, 1].astype(np.int8)
+    return np.ascontiguousarray(np.where(opp[:, 1] >= 0, prod, 0), dtype=np.int8)
+
+
+def chunk_items(offsets, vis):
+    """Indices of the items (faces, edges) of the visible chunks ``vis``."""
+    return _chunk_range(offsets, np.ascontiguousarray(vis, dtype=np.bool_))
+
+
 @nb.njit(cache=True)
-def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, idx, lo_e, hi_e, buf, H, W, S, fx, fy,
+def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, idx, lo_e, hi_e, buf, H, W, S, fx, fy,
                 tw, pix, Js, geo, base, cap):
     """Outline samples of the edges idx[lo_e:hi_e], written from index ``base``; returns their number
     (``cap`` when they did not fit)."""
@@ -346,14 +400,15 @@ def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_face_sign, idx, l
         e = idx[ii]
         # manifold edge: an outline candidate only if both triangles fold to one side of it, i.e. the
         # opposite vertices are not on opposite sides: sign(A_1) sign(A_2) s_1 s_2 >= 0, where A_k is the
-        # area of triangle k in its own order and s_k = +-1 says which way it runs the edge; where a
-        # sign is not clear of rounding (0), the opposite vertices are projected below instead
+        # area of triangle k in its own order and s_k = +-1 says which way it runs the edge (edge_fold:
+        # s_1 s_2); where a sign is not clear of rounding (0), the opposite vertices are projected below
         geometric = False
-        if opp[e, 1] >= 0:
-            g1, g2 = fs[edge_face[e, 0]], fs[edge_face[e, 1]]
-            if g1 == 0 or g2 == 0:
+        p = edge_fold[e]
+        if p != 0:
+            g = fs[edge_face[e, 0]] * fs[edge_face[e, 1]]
+            if g == 0:
                 geometric = True
-            elif g1 * g2 * edge_face_sign[e, 0] * edge_face_sign[e, 1] < 0:
+            elif g * p < 0:
                 continue
         i, j = edges[e, 0], edges[e, 1]
         za, zb = uvz[i, 2], uvz[j, 2]

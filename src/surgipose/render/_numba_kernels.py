@@ -179,17 +179,46 @@ def _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
 
 
 @nb.njit(cache=True, inline="always")
-def _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, cut):
+def _cone_consts(A, Bv, RA, RB, bi, C):
+    """Per-primitive terms of :func:`_prim` that do not depend on the pixel, for state bi: C (P, 11) =
+    (a, u = b - a, a.a, a.u, u.u, r_a, r_b), computed as :func:`_prim` computes them."""
+    for i in range(A.shape[1]):
+        ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
+        ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
+        C[i, 0], C[i, 1], C[i, 2], C[i, 3], C[i, 4], C[i, 5] = ax, ay, az, ux, uy, uz
+        C[i, 6] = ax * ax + ay * ay + az * az
+        C[i, 7] = ax * ux + ay * uy + az * uz
+        C[i, 8] = ux * ux + uy * uy + uz * uz
+        C[i, 9], C[i, 10] = RA[bi, i], RB[bi, i]
+
+
+@nb.njit(cache=True, inline="always")
+def _alpha_pixel(C, act, na, dx, dy, dz, f, sigma, cut):
     """Silhouette coverage only (the scoring path: no depth, occlusion or shading); a primitive whose
-    edge is more than ``cut`` sigma away is dropped."""
+    edge is more than ``cut`` sigma away is dropped.  ``C``: :func:`_cone_consts` of the state (the
+    arithmetic of :func:`_prim`, with its pixel-independent terms made once)."""
     prod = 1.0
     for k in range(na):
         i = act[k]
-        ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
-        ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
-        _, _, _, _, _, t, _, dist, r = _prim(dx, dy, dz, ax, ay, az, ux, uy, uz, RA[bi, i], RB[bi, i], f, sigma)
+        da = dx * C[i, 0] + dy * C[i, 1] + dz * C[i, 2]
+        du = dx * C[i, 3] + dy * C[i, 4] + dz * C[i, 5]
+        aa, au, uu = C[i, 6], C[i, 7], C[i, 8]
+        den = uu - du * du
+        if den < 1e-18:
+            den = 1e-18
+        sr = (da * du - au) / den
+        s = sr
+        if sr <= 0.0:
+            s = 0.0
+        elif sr >= 1.0:
+            s = 1.0
+        t = da + s * du
         if t > 1e-6:
-            e = (r - dist) * f / t
+            dist2 = aa + 2.0 * s * au + s * s * uu - t * t
+            if dist2 < 1e-18:
+                dist2 = 1e-18
+            r = C[i, 9] + s * (C[i, 10] - C[i, 9])
+            e = (r - math.sqrt(dist2)) * f / t
             if e > -cut * sigma:
                 prod *= 1.0 - 1.0 / (1.0 + math.exp(-e / sigma))
     return 1.0 - prod
@@ -225,15 +254,16 @@ def _shade_sum(al, E, S, sh, color, act, na):
 
 
 @nb.njit(cache=True, inline="always")
-def _alpha_row(A, Bv, RA, RB, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o):
-    """Silhouette coverage of row y of state bi into alpha_o (lo, hi, act: the row's scratch)."""
+def _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o):
+    """Silhouette coverage of row y of state bi into alpha_o (C: its :func:`_cone_consts`; lo, hi, act:
+    the row's scratch)."""
     xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
     for x in range(xmin, xmax + 1):
         na = _active(lo, hi, x, act)
         if na == 0:
             continue
         dx, dy, dz = _ray(Kinv, bi, x, y)
-        alpha_o[bi, y, x] = _alpha_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, cut)
+        alpha_o[bi, y, x] = _alpha_pixel(C, act, na, dx, dy, dz, f, sigma, cut)
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
@@ -246,7 +276,9 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
         f = F[bi]
         al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
         if not (want_parts or want_rgb or want_depth):
-            _alpha_row(A, Bv, RA, RB, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
+            C = np.empty((P, 11))
+            _cone_consts(A, Bv, RA, RB, bi, C)
+            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
             continue
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
@@ -285,8 +317,10 @@ def _forward_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, alpha_o):
         act = np.zeros(P, dtype=np.int64)
         lo = np.zeros(P, dtype=np.int64)
         hi = np.zeros(P, dtype=np.int64)
+        C = np.empty((P, 11))
+        _cone_consts(A, Bv, RA, RB, bi, C)
         for y in range(H):
-            _alpha_row(A, Bv, RA, RB, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
+            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)

@@ -211,6 +211,8 @@ class MeshRenderer:
         ms = self.meshes          # the silhouette fill's chain: coefficients (kept zero), edges, their coefficients
         self._chain = (np.zeros(len(ms.edges), np.int32), np.empty(len(ms.edges), np.int64),
                        np.empty(len(ms.edges), np.int64))
+        self._edge_fold = mk.edge_folds(ms.opp, ms.edge_face_sign)   # the outline sampling's fold test
+        self._visible_edges = {}  # visible chunks -> their edges (the same few sets recur)
         self._drawn = {}          # the last two silhouettes gauss_newton drew: (state, K, H, W) -> pose and raster
         if meshes is None:
             self._cull_open_links()
@@ -282,7 +284,9 @@ class MeshRenderer:
         drawing every triangle, at about half the cost."""
         S, ms = self.S, self.meshes
         w, fs = np.empty(len(ms.faces), np.int8), np.empty(len(ms.faces), np.int8)
-        mk.face_signs(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, S, w, fs)
+        xyz = np.empty((len(uvz), 3))
+        mk.cell_coords(uvz, S, xyz)
+        mk.face_signs(xyz, ms.faces, ms.face_cull, ms.chunk_faces, vis, w, fs)
         if full:
             buf = np.zeros((H * S, W * S), np.uint8)
             zbuf, fbuf = np.zeros((H * S, W * S)), np.zeros((H * S, W * S), np.int64)
@@ -297,7 +301,7 @@ class MeshRenderer:
                                                         np.empty((H * S, 2), np.int64))
             n = mk.contour_chain(w, ms.face_edge, ms.face_edge_sign, coef, ce, cc)
             cov = np.empty((H, W))
-            mk.winding_fill(uvz, ms.edges, ce, cc, n, H, W, S, *scratch, buf, cov)
+            mk.winding_fill(xyz, ms.edges, ce, cc, n, H, W, S, *scratch, buf, cov)
         if full:
             cov = np.empty((H, W))
             mk.coverage(buf, H, W, S, cov)
@@ -308,13 +312,18 @@ class MeshRenderer:
         triangles' area signs, from :meth:`_raster`)."""
         cap = 64 * (H + W) * self.S
         ms = self.meshes
+        key = vis.tobytes()
+        idx = self._visible_edges.get(key)
+        if idx is None:
+            if len(self._visible_edges) >= 64:
+                self._visible_edges.clear()
+            idx = self._visible_edges[key] = mk.chunk_items(ms.chunk_edges, vis)
         while True:
             pix = np.empty(cap, np.int64)
             Js = np.empty((cap, 9))
             geo = np.empty((cap, 5))
-            n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, ms.edge_face_sign,
-                                ms.chunk_edges, vis, buf, H, W, self.S,
-                                float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
+            n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, self._edge_fold, idx, buf,
+                                H, W, self.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
             if n < cap:
                 return n, pix, Js, geo
             cap *= 4
