@@ -107,12 +107,13 @@ class MeshSet:
             acc["fcull"].append(np.full(len(f), cull, np.uint8))
             nv, nf, ne = nv + len(v), nf + len(f), ne + len(e)
         cat = lambda k, dt: np.ascontiguousarray(np.concatenate(acc[k]), dtype=dt)
-        return cls(links, cat("verts", np.float64), cat("vlink", np.int64), cat("faces", np.int64),
-                   cat("fpart", np.int64), cat("fcol", np.float64), cat("fcull", np.uint8), cat("edges", np.int64),
-                   cat("opp", np.int64),
+        # int32 vertex / face / edge indices: half the memory traffic of the per-crop passes
+        return cls(links, cat("verts", np.float64), cat("vlink", np.int32), cat("faces", np.int32),
+                   cat("fpart", np.int64), cat("fcol", np.float64), cat("fcull", np.uint8), cat("edges", np.int32),
+                   cat("opp", np.int32),
                    np.array(acc["cf"] + [nf], np.int64), np.array(acc["ce"] + [ne], np.int64),
                    np.array(acc["cl"], np.int64), np.array(acc["cc"], np.float64), np.array(acc["cr"], np.float64),
-                   cat("fe", np.int64), cat("fes", np.int8), cat("ef", np.int64), cat("efs", np.int8))
+                   cat("fe", np.int32), cat("fes", np.int8), cat("ef", np.int32), cat("efs", np.int8))
 
     def visible_chunks(self, Tcl: np.ndarray, K: np.ndarray, H: int, W: int) -> np.ndarray:
         """Chunks whose bounding sphere may reach the H x W crop of intrinsics K (Tcl: (L, 3, 4) camera <- link)."""
