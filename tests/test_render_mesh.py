@@ -42,8 +42,8 @@ def _shape_area(V, F, t, S, K, H, grad=False):
     Tc = np.zeros((1, 3, 4))
     Tc[0, :, :3] = np.eye(3)
     Tc[0, :, 3] = t
-    X, uvz = np.empty((len(V), 3)), np.empty((len(V), 3))
-    mk.transform(V, vl, Tc, K, X, uvz)
+    X, uvz, xyz = np.empty((len(V), 3)), np.empty((len(V), 3)), np.empty((len(V), 3))
+    mk.transform(V, vl, Tc, K, S, X, uvz, xyz)
     buf = np.zeros((H * S, H * S), np.uint8)
     one = np.ones(1, np.uint8)
     mk.raster(uvz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, H, H, S, buf,
@@ -57,8 +57,6 @@ def _shape_area(V, F, t, S, K, H, grad=False):
     pix, Js, geo = np.empty(200000, np.int64), np.empty((200000, 9)), np.empty((200000, 5))
     fe, fes = _face_edges(F, E)
     w, fs = np.empty(len(F), np.int8), np.empty(len(F), np.int8)
-    xyz = np.empty((len(V), 3))
-    mk.cell_coords(uvz, S, xyz)
     mk.face_signs(xyz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, w, fs)
     ef, efs = _edge_faces(fe, fes, len(E))
     n = mk.edge_samples(uvz, X, vl, E, O, fs, ef, mk.edge_folds(O, efs), np.arange(len(E)), buf, H, H, S,
@@ -143,10 +141,10 @@ def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, me
         if k % 3 == 2:
             T[2, 3] = rng.uniform(-0.01, 0.01)             # the camera plane through the tool
         for r in (mesh, nocull):
-            X, uvz, tw, vis = r._pose(T, np.asarray(q, float), K, 64, 64)
+            X, uvz, xyz, tw, vis = r._pose(T, np.asarray(q, float), K, 64, 64)
             n_part += k % 3 == 1 and vis.sum() < len(vis)
             n_near += k % 3 == 2 and bool((uvz[:, 2] <= mk.ZNEAR).any())
-            buf, _, _, cov, fs = r._raster(uvz, vis, 64, 64, False)
+            buf, _, _, cov, fs = r._raster(uvz, xyz, vis, 64, 64, False)
             ref = _drawn_cells(r, uvz, vis, 64)
             np.testing.assert_array_equal(buf, ref)
             assert not r._fill_scratch[(64, 64)][0].any() and not r._chain[0].any()
@@ -169,8 +167,8 @@ def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, me
     T, q, K = random_views(tool, 1, 64, seed=32)[0]
     T = np.array(T, float)
     T[1, 3] = np.nan                                   # a broken state draws nothing (nor garbage rows)
-    X, uvz, tw, vis = mesh._pose(T, np.asarray(q, float), np.asarray(K, float), 64, 64)
-    assert not mesh._raster(uvz, vis, 64, 64, False)[0].any() and not _drawn_cells(mesh, uvz, vis, 64).any()
+    X, uvz, xyz, tw, vis = mesh._pose(T, np.asarray(q, float), np.asarray(K, float), 64, 64)
+    assert not mesh._raster(uvz, xyz, vis, 64, 64, False)[0].any() and not _drawn_cells(mesh, uvz, vis, 64).any()
     assert ms.face_edge.shape == ms.faces.shape      # every triangle edge is in the edge list (both ways)
     e = ms.edges[ms.face_edge]
     a, b = ms.faces, ms.faces[:, [1, 2, 0]]
@@ -205,7 +203,7 @@ def test_chunk_culling_keeps_every_drawn_triangle(tool, mesh, monkeypatch):
     for T, q, K in random_views(tool, 4, 64, seed=21):
         K = K.copy()
         K[:2, 2] += rng.uniform(-40, 40, 2)           # the crop off centre: part of the tool outside it
-        X, uvz, tw, vis = mesh._pose(T, q, K, 64, 64)
+        X, uvz, xyz, tw, vis = mesh._pose(T, q, K, 64, 64)
         assert 0 < vis.sum() < len(vis)                 # some, not all, chunks are culled
         a = _render(mesh, T, q, K, 64).alpha.numpy()
         with monkeypatch.context() as m:
@@ -398,8 +396,8 @@ def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh
     same samples (as a set) whatever the capacity, and a capacity too small is reported as len(pix)
     (so that :meth:`MeshRenderer._samples` retries), never as a silently truncated outline."""
     T, q, K = random_views(tool, 1, 96, seed=4)[0]
-    X, uvz, tw, vis = mesh._pose(np.asarray(T), np.asarray(q), np.asarray(K), 96, 96)
-    buf, _, _, _, fs = mesh._raster(uvz, vis, 96, 96, False)
+    X, uvz, xyz, tw, vis = mesh._pose(np.asarray(T), np.asarray(q), np.asarray(K), 96, 96)
+    buf, _, _, _, fs = mesh._raster(uvz, xyz, vis, 96, 96, False)
     ms = mesh.meshes
 
     def run(cap):

@@ -146,23 +146,13 @@ def raster(uvz, faces, face_cull, chunk_faces, vis, H, W, S, buf, zbuf, fbuf):
 
 
 @nb.njit(cache=True, parallel=True)
-def cell_coords(uvz, S, xyz):
-    """Vertices in supersampled cell coordinates: ``xyz`` (V, 3) = ((u + 0.5) S - 0.5, (v + 0.5) S - 0.5, z)
-    (cell centres at integers), made once per crop for :func:`face_signs` and :func:`winding_fill`."""
-    for k in nb.prange(uvz.shape[0]):
-        xyz[k, 0] = (uvz[k, 0] + 0.5) * S - 0.5
-        xyz[k, 1] = (uvz[k, 1] + 0.5) * S - 0.5
-        xyz[k, 2] = uvz[k, 2]
-
-
-@nb.njit(cache=True, parallel=True)
 def face_signs(xyz, faces, face_cull, chunk_faces, vis, w, fs):
     """``fs`` (F,) int8: the sign of each triangle's projected area in its own vertex order (+1, -1) where
     it is clear of rounding (|area| > 1e-11 (1 + sum of |coordinates|)^2 cell^2), else 0 (the outline
     sampling then decides its edges' fold geometrically, as without the signs);
     ``w`` (F,) int8: that sign for each triangle :func:`raster` draws (those of the visible chunks in
     front of z = ZNEAR, not degenerate, and facing the camera where culled), 0 for every other.
-    ``xyz``: the vertices in cell coordinates (:func:`cell_coords`).  Branch-free selects per triangle."""
+    ``xyz``: the vertices in cell coordinates (:func:`transform`).  Branch-free selects per triangle."""
     for c in nb.prange(len(vis)):
         vc = vis[c]
         for f in range(chunk_faces[c], chunk_faces[c + 1]):
@@ -213,7 +203,7 @@ def winding_fill(xyz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
     half-open in y, so a vertex on a row counts once; crossings left of the crop count from column 0),
     then every row is summed from the left.  ``acc`` (H*S, W*S) int32 scratch, zero on entry and left
     zero; ``span`` (H*S, 2) int64 scratch.  Also the pixel coverage ``cov`` (H, W), as :func:`coverage`.
-    ``xyz``: the vertices in cell coordinates (:func:`cell_coords`).  Parallel over NBLOCK bands of
+    ``xyz``: the vertices in cell coordinates (:func:`transform`).  Parallel over NBLOCK bands of
     whole pixel rows (each writes only its own rows)."""
     HS, WS = H * S, W * S
     rows = ((H + NBLOCK - 1) // NBLOCK) * S
@@ -321,29 +311,33 @@ def _covered(buf, u, v, S):
 
 
 @nb.njit(cache=True, parallel=True)
-def transform(verts, vlink, Tcl, K, X, uvz):
-    """Camera-frame vertices X = R_l v + t_l (Tcl (L, 3, 4) per link) and their projections (u, v, z)."""
+def transform(verts, vlink, Tcl, K, S, X, uvz, xyz):
+    """Camera-frame vertices X = R_l v + t_l (Tcl (L, 3, 4) per link), their projections uvz (u, v, z)
+    and the same in supersampled cell coordinates xyz ((u + 0.5) S - 0.5, (v + 0.5) S - 0.5, z; cell
+    centres at integers) for :func:`face_signs` and :func:`winding_fill`."""
     for k in nb.prange(verts.shape[0]):
         l = vlink[k]
         for r in range(3):
             X[k, r] = Tcl[l, r, 0] * verts[k, 0] + Tcl[l, r, 1] * verts[k, 1] + Tcl[l, r, 2] * verts[k, 2] + Tcl[l, r, 3]
-        _project(X, K, k, uvz)
+        _project(X, K, k, S, uvz, xyz)
 
 
 @nb.njit(cache=True, parallel=True)
-def project(X, K, uvz):
-    """The projections (u, v, z) of camera-frame vertices X with intrinsics K (as :func:`transform`)."""
+def project(X, K, S, uvz, xyz):
+    """The projections uvz and cell coordinates xyz of camera-frame vertices X with intrinsics K (as
+    :func:`transform`)."""
     for k in nb.prange(X.shape[0]):
-        _project(X, K, k, uvz)
+        _project(X, K, k, S, uvz, xyz)
 
 
 @nb.njit(cache=True, inline="always")
-def _project(X, K, k, uvz):
+def _project(X, K, k, S, uvz, xyz):
     z = X[k, 2]
     iz = 1.0 / z if abs(z) > 1e-12 else 1e12
-    uvz[k, 0] = (K[0, 0] * X[k, 0] + K[0, 1] * X[k, 1]) * iz + K[0, 2]
-    uvz[k, 1] = K[1, 1] * X[k, 1] * iz + K[1, 2]
-    uvz[k, 2] = z
+    u = (K[0, 0] * X[k, 0] + K[0, 1] * X[k, 1]) * iz + K[0, 2]
+    v = K[1, 1] * X[k, 1] * iz + K[1, 2]
+    uvz[k, 0], uvz[k, 1], uvz[k, 2] = u, v, z
+    xyz[k, 0], xyz[k, 1], xyz[k, 2] = (u + 0.5) * S - 0.5, (v + 0.5) * S - 0.5, z
 
 
 @nb.njit(cache=True, parallel=True)

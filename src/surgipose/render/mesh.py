@@ -243,25 +243,26 @@ class MeshRenderer:
 
     # -------------------------------------------------------------- posing
     def _pose(self, T: np.ndarray, q: np.ndarray, K: np.ndarray, H: int, W: int):
-        """One state: camera-frame vertices X (V, 3), projections uvz (V, 3) with crop intrinsics K,
-        and the per-link twists tw (L, 9, 6): dX/dx_c = omega_c x X + v_c for the increment
-        x = [omega, dt, dq] of :func:`surgipose.refine.refine_lm` (R = Exp(omega) R0, t = t0 + dt),
-        and which chunks may be seen in the H x W crop."""
+        """One state: camera-frame vertices X (V, 3), projections uvz (V, 3) with crop intrinsics K and
+        the same in supersampled cell coordinates xyz (:func:`mk.transform`), the per-link twists
+        tw (L, 9, 6): dX/dx_c = omega_c x X + v_c for the increment x = [omega, dt, dq] of
+        :func:`surgipose.refine.refine_lm` (R = Exp(omega) R0, t = t0 + dt), and which chunks may be
+        seen in the H x W crop -> (X, uvz, xyz, tw, vis)."""
         ms = self.meshes
         key = (T.tobytes(), q.tobytes())
-        uvz = np.empty((len(ms.verts), 3))
+        uvz, xyz = np.empty((len(ms.verts), 3)), np.empty((len(ms.verts), 3))
         K = np.ascontiguousarray(K, dtype=float)
         if self._memo is not None and self._memo[0] == key:     # the other crop of the same state
             Tcl, tw, X = self._memo[1]
-            mk.project(X, K, uvz)
+            mk.project(X, K, self.S, uvz, xyz)
         else:
             T_sl, screws = self.model.fk_links_jac(q[None], ms.links)
             tw = ToolModel.increment_twists(T[:3, :3], T[:3, 3], screws, len(ms.links))
             Tcl = np.ascontiguousarray((T @ T_sl[0])[:, :3, :])
             X = np.empty((len(ms.verts), 3))
-            mk.transform(ms.verts, ms.vlink, Tcl, K, X, uvz)
+            mk.transform(ms.verts, ms.vlink, Tcl, K, self.S, X, uvz, xyz)
             self._memo = (key, (Tcl, tw, X))      # X is only read (never written) by its users
-        return X, uvz, tw, ms.visible_chunks(Tcl, K, H, W)
+        return X, uvz, xyz, tw, ms.visible_chunks(Tcl, K, H, W)
 
     def footprint(self, T_camera_shaft, q, K, H: int, W: int):
         """Pixel box (x0, y0, x1, y1), x1 / y1 exclusive, that holds the tool's silhouette in an H x W
@@ -269,7 +270,7 @@ class MeshRenderer:
         margin), or None where none of it is in the image."""
         T = np.asarray(T_camera_shaft, float).reshape(4, 4)
         K = np.asarray(K, float).reshape(3, 3)
-        _, uvz, _, _ = self._pose(T, np.asarray(q, float).reshape(3), K, H, W)
+        _, uvz, _, _, _ = self._pose(T, np.asarray(q, float).reshape(3), K, H, W)
         uv = uvz[uvz[:, 2] > mk.ZNEAR, :2]
         if not len(uv):
             return None
@@ -278,15 +279,13 @@ class MeshRenderer:
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
         return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
 
-    def _raster(self, uvz, vis, H, W, full):
+    def _raster(self, uvz, xyz, vis, H, W, full):
         """-> (cells covered, with ``full`` their depth and nearest triangle (else None), pixel
         coverage, the triangles' projected-area signs for :meth:`_samples`).  The silhouette alone is
         filled from the outline of the drawn triangles (:func:`mk.winding_fill`): the same cells as
         drawing every triangle, at about half the cost."""
         S, ms = self.S, self.meshes
         w, fs = np.empty(len(ms.faces), np.int8), np.empty(len(ms.faces), np.int8)
-        xyz = np.empty((len(uvz), 3))
-        mk.cell_coords(uvz, S, xyz)
         mk.face_signs(xyz, ms.faces, ms.face_cull, ms.chunk_faces, vis, w, fs)
         if full:
             buf = np.zeros((H * S, W * S), np.uint8)
@@ -374,8 +373,8 @@ class MeshRenderer:
         key = (T0.tobytes(), q0.tobytes(), K.tobytes(), H, W)
         drawn = self._drawn.get(key)    # the same state drawn again (a start scored, then refined from)
         if drawn is None:
-            X, uvz, tw, vis = self._pose(T0, q0, K, H, W)
-            buf, _, _, cov, fs = self._raster(uvz, vis, H, W, False)
+            X, uvz, xyz, tw, vis = self._pose(T0, q0, K, H, W)
+            buf, _, _, cov, fs = self._raster(uvz, xyz, vis, H, W, False)
             if len(self._drawn) >= 2:
                 self._drawn.pop(next(iter(self._drawn)))
             self._drawn[key] = (X, uvz, tw, vis, buf, cov, fs)
@@ -484,8 +483,8 @@ class _MeshRenderFn(torch.autograd.Function):
         depth = np.zeros((B, H, W) if want_depth else (B, 0))
         saved = []
         for b in range(B):
-            X, uvz, tw, vis = r._pose(Tn[b], qn[b], Kn[b], H, W)
-            buf, zbuf, fbuf, alpha[b], fs = r._raster(uvz, vis, H, W, full)
+            X, uvz, xyz, tw, vis = r._pose(Tn[b], qn[b], Kn[b], H, W)
+            buf, zbuf, fbuf, alpha[b], fs = r._raster(uvz, xyz, vis, H, W, full)
             if full:
                 pa, rg, de = np.zeros((len(PARTS), H, W)), np.zeros((H, W, 3)), np.zeros((H, W))
                 mk.resolve(buf, zbuf, fbuf, r.meshes.face_part, r._face_rgb(X), H, W, r.S, pa, rg, de)
