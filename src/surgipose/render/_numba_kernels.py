@@ -254,6 +254,59 @@ def _shade_sum(al, E, S, sh, color, act, na):
 
 
 @nb.njit(cache=True, inline="always")
+def _eval_pixel_sil(C, act, na, dx, dy, dz, f, sigma, al, st):
+    """:func:`_eval_pixel` for the silhouette alone (the Gauss-Newton pass without colour): the same
+    coverage al and intermediates st[i, :10], without depth and shading; ``C``: :func:`_cone_consts`.
+    Returns (alpha, number of primitives kept)."""
+    prod = 1.0
+    nk = 0
+    for k in range(na):
+        i = act[k]
+        da = dx * C[i, 0] + dy * C[i, 1] + dz * C[i, 2]
+        du = dx * C[i, 3] + dy * C[i, 4] + dz * C[i, 5]
+        aa, au, uu = C[i, 6], C[i, 7], C[i, 8]
+        den = uu - du * du
+        if den < 1e-18:
+            den = 1e-18
+        sr = (da * du - au) / den
+        interior = 1.0
+        s = sr
+        if sr <= 0.0:
+            s = 0.0
+            interior = 0.0
+        elif sr >= 1.0:
+            s = 1.0
+            interior = 0.0
+        t = da + s * du
+        if t <= 1e-6:
+            continue
+        dist2 = aa + 2.0 * s * au + s * s * uu - t * t
+        if dist2 < 1e-18:
+            dist2 = 1e-18
+        dist = math.sqrt(dist2)
+        r = C[i, 9] + s * (C[i, 10] - C[i, 9])
+        e = (r - dist) * f / t
+        if e < -CUT * sigma:
+            continue
+        act[nk] = i
+        nk += 1
+        st[i, 0] = s
+        st[i, 1] = interior
+        st[i, 2] = t
+        st[i, 3] = dist2
+        st[i, 4] = dist
+        st[i, 5] = r
+        st[i, 6] = da
+        st[i, 7] = du
+        st[i, 8] = den
+        st[i, 9] = e
+        a_ = 1.0 / (1.0 + math.exp(-e / sigma))
+        al[i] = a_
+        prod *= 1.0 - a_
+    return 1.0 - prod, nk
+
+
+@nb.njit(cache=True, inline="always")
 def _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o):
     """Silhouette coverage of row y of state bi into alpha_o (C: its :func:`_cone_consts`; lo, hi, act:
     the row's scratch)."""
@@ -426,6 +479,20 @@ def _scalar_grads(g_e, g_z, g_sh, st, i, f):
 
 
 @nb.njit(cache=True, inline="always")
+def _scalar_grads_e(st, i, f):
+    """:func:`_scalar_grads` (1, 0, 0): the silhouette's basis, d e = 1 (no depth or shading terms,
+    which add only zeros there) -> (de/dt, de/ddist2, de/dr)."""
+    t, dist2, dist, e = st[i, 2], st[i, 3], st[i, 4], st[i, 9]
+    g_r = f / t
+    g_dist = -1.0 * f / t
+    g_t = -1.0 * e / t
+    g_dist2 = g_dist / (2.0 * dist)
+    if dist2 <= 1e-18:
+        g_dist2 = 0.0
+    return g_t, g_dist2, g_r
+
+
+@nb.njit(cache=True, inline="always")
 def _geom_grad(g_t, g_dist2, g_r, st, i, A, Bv, RA, RB, bi, dx, dy, dz):
     """(dL/dt, dL/ddist2, dL/dr) -> gradients w.r.t. the end points A, B (camera frame) and radii."""
     s, interior, t = st[i, 0], st[i, 1], st[i, 2]
@@ -478,6 +545,8 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
         jtj = np.zeros((9, 9))
         jtr = np.zeros(9)
         cost = 0.0
+        C = np.empty((P, 11))
+        _cone_consts(A, Bv, RA, RB, bi, C)
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(W):
             v = valid[y, x]
@@ -494,7 +563,11 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
             dx, dy, dz = 0.0, 0.0, 1.0
             if na > 0:
                 dx, dy, dz = _ray(Kinv, bi, x, y)
-                alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+                if use_rgb:
+                    alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+                else:
+                    alpha, na = _eval_pixel_sil(C, act, na, dx, dy, dz, f, sigma, al, st)
+                    zref = 0.0
             if na > 0:
                 if use_rgb:
                     S = _visibility(al, z, act, na, zref, tau, E, clampd)
@@ -539,8 +612,11 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
                 # d (e, z, shade) / d (A_i, B_i), contracted with M_i -> G (3 x 9); the silhouette
                 # alone needs only d e
                 for bas in range(3 if use_rgb else 1):
-                    g_t, g_dist2, g_r = _scalar_grads(1.0 if bas == 0 else 0.0, 1.0 if bas == 1 else 0.0,
-                                                      1.0 if bas == 2 else 0.0, st, i, f)
+                    if use_rgb:
+                        g_t, g_dist2, g_r = _scalar_grads(1.0 if bas == 0 else 0.0, 1.0 if bas == 1 else 0.0,
+                                                          1.0 if bas == 2 else 0.0, st, i, f)
+                    else:
+                        g_t, g_dist2, g_r = _scalar_grads_e(st, i, f)
                     g6 = _geom_grad(g_t, g_dist2, g_r, st, i, A, Bv, RA, RB, bi, dx, dy, dz)
                     for c in range(9):
                         acc = 0.0
