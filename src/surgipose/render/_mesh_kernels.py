@@ -77,7 +77,7 @@ def _chunk_range(offsets, vis):
     for c in range(len(vis)):
         if vis[c]:
             n += offsets[c + 1] - offsets[c]
-    out = np.empty(n, np.int64)
+    out = np.empty(n, np.int32)
     k = 0
     for c in range(len(vis)):
         if vis[c]:
@@ -201,7 +201,7 @@ def winding_fill(xyz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
     :func:`raster` draws (up to centres exactly on an outline edge), from the outline alone.  Each
     chain edge adds its coefficient to the cells right of where it crosses each cell row (rows
     half-open in y, so a vertex on a row counts once; crossings left of the crop count from column 0),
-    then every row is summed from the left.  ``acc`` (H*S, W*S) int32 scratch, zero on entry and left
+    then every row is summed from the left.  ``acc`` (H*S, W*S) int16 scratch, zero on entry and left
     zero; ``span`` (H*S, 2) int64 scratch.  Also the pixel coverage ``cov`` (H, W), as :func:`coverage`.
     ``xyz``: the vertices in cell coordinates (:func:`transform`).  Parallel over NBLOCK bands of
     whole pixel rows (each writes only its own rows)."""

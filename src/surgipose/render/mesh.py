@@ -210,8 +210,8 @@ class MeshRenderer:
         self._gn_scratch = {}     # (H, W) -> Gauss-Newton scratch buffers, kept zero between calls
         self._fill_scratch = {}   # (H, W) -> winding-fill accumulator and row spans, accumulator kept zero
         ms = self.meshes          # the silhouette fill's chain: coefficients (kept zero), edges, their coefficients
-        self._chain = (np.zeros(len(ms.edges), np.int32), np.empty(len(ms.edges), np.int64),
-                       np.empty(len(ms.edges), np.int64))
+        self._chain = (np.zeros(len(ms.edges), np.int32), np.empty(len(ms.edges), np.int32),
+                       np.empty(len(ms.edges), np.int32))
         self._edge_fold = mk.edge_folds(ms.opp, ms.edge_face_sign)   # the outline sampling's fold test
         self._visible_edges = {}  # visible chunks -> their edges (the same few sets recur)
         self._drawn = {}          # the last two silhouettes gauss_newton drew: (state, K, H, W) -> pose and raster
@@ -297,7 +297,7 @@ class MeshRenderer:
             coef, ce, cc = self._chain
             scratch = self._fill_scratch.get((H, W))
             if scratch is None:
-                scratch = self._fill_scratch[(H, W)] = (np.zeros((H * S, W * S), np.int32),
+                scratch = self._fill_scratch[(H, W)] = (np.zeros((H * S, W * S), np.int16),
                                                         np.empty((H * S, 2), np.int64))
             n = mk.contour_chain(w, ms.face_edge, ms.face_edge_sign, coef, ce, cc)
             cov = np.empty((H, W))
