@@ -59,7 +59,7 @@ def _shape_area(V, F, t, S, K, H, grad=False):
     w, fs = np.empty(len(F), np.int8), np.empty(len(F), np.int8)
     mk.face_signs(xyz, F, np.zeros(len(F), np.uint8), np.array([0, len(F)]), one, w, fs)
     ef, efs = _edge_faces(fe, fes, len(E))
-    n = mk.edge_samples(uvz, X, vl, E, O, fs, ef, mk.edge_folds(O, efs), np.arange(len(E)), buf, H, H, S,
+    n = mk.edge_samples(uvz, X, vl, E, O, fs, ef, mk.edge_folds(O, efs), np.array([0, len(E)]), one, buf, H, H, S,
                         K[0, 0], K[1, 1], tw, pix, Js, geo)
     return cov.sum(), Js[:n, 3:6].sum(0)
 
@@ -403,8 +403,7 @@ def test_outline_samples_pack_the_parallel_blocks_and_report_overflow(tool, mesh
     def run(cap):
         pix, Js, geo = np.empty(cap, np.int64), np.empty((cap, 9)), np.empty((cap, 5))
         n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, mk.edge_folds(ms.opp, ms.edge_face_sign),
-                            mk.chunk_items(ms.chunk_edges, vis), buf, 96, 96, mesh.S, float(K[0, 0]), float(K[1, 1]),
-                            tw, pix, Js, geo)
+                            ms.chunk_edges, vis, buf, 96, 96, mesh.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
         if n == cap:
             return None
         order = np.lexsort((geo[:n, 1], geo[:n, 0]))

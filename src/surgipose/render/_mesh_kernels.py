@@ -171,13 +171,14 @@ def face_signs(xyz, faces, face_cull, chunk_faces, vis, w, fs):
 
 
 @nb.njit(cache=True)
-def contour_chain(w, face_edge, face_edge_sign, coef, out_e, out_c):
+def contour_chain(w, face_edge, face_edge_sign, edges, xyz, coef, out_seg, out_c):
     """The boundary of the drawn triangles as a 1-chain: each triangle of sign ``w`` = +-1 adds its
     three edges, traversed in its own vertex order, times ``w`` (so that each encloses +1); an edge
     shared by two drawn triangles of one surface cancels.  ``face_edge`` (F, 3): the edge (index into
     the edge list) from vertex k to k + 1 of each triangle, ``face_edge_sign`` +1 where that runs
-    from edges[e, 0] to edges[e, 1].  Writes the edges whose coefficient is not 0 and the coefficient
-    (as run from edges[e, 0] to edges[e, 1]) to ``out_e`` / ``out_c`` in edge order and returns their
+    from edges[e, 0] to edges[e, 1].  Writes, in edge order, each edge whose coefficient is not 0 as
+    its end points in cell coordinates (``xyz``, :func:`transform`) ``out_seg`` (., 4) = (x0, y0, x1, y1)
+    from edges[e, 0] to edges[e, 1], and the coefficient as run that way ``out_c``; returns their
     number.  ``coef`` (E,) int32 scratch, zero on entry and left zero."""
     for f in range(len(w)):
         s = w[f]
@@ -187,7 +188,8 @@ def contour_chain(w, face_edge, face_edge_sign, coef, out_e, out_c):
     n = 0
     for e in range(len(coef)):
         if coef[e] != 0:
-            out_e[n] = e
+            i, j = edges[e, 0], edges[e, 1]
+            out_seg[n, 0], out_seg[n, 1], out_seg[n, 2], out_seg[n, 3] = xyz[i, 0], xyz[i, 1], xyz[j, 0], xyz[j, 1]
             out_c[n] = coef[e]
             coef[e] = 0
             n += 1
@@ -195,7 +197,7 @@ def contour_chain(w, face_edge, face_edge_sign, coef, out_e, out_c):
 
 
 @nb.njit(cache=True, parallel=True)
-def winding_fill(xyz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
+def winding_fill(chain_seg, chain_c, n, H, W, S, acc, span, buf, cov):
     """Fill ``buf`` (H*S, W*S) uint8 with the cells whose centre the chain (:func:`contour_chain`)
     winds around at least once, i.e. that at least one drawn triangle covers: the same cells as
     :func:`raster` draws (up to centres exactly on an outline edge), from the outline alone.  Each
@@ -203,8 +205,8 @@ def winding_fill(xyz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
     half-open in y, so a vertex on a row counts once; crossings left of the crop count from column 0),
     then every row is summed from the left.  ``acc`` (H*S, W*S) int16 scratch, zero on entry and left
     zero; ``span`` (H*S, 2) int64 scratch.  Also the pixel coverage ``cov`` (H, W), as :func:`coverage`.
-    ``xyz``: the vertices in cell coordinates (:func:`transform`).  Parallel over NBLOCK bands of
-    whole pixel rows (each writes only its own rows)."""
+    ``chain_seg``, ``chain_c``: the chain's n edges (:func:`contour_chain`).  Parallel over NBLOCK bands
+    of whole pixel rows (each writes only its own rows)."""
     HS, WS = H * S, W * S
     rows = ((H + NBLOCK - 1) // NBLOCK) * S
     for b in nb.prange(NBLOCK):
@@ -214,9 +216,7 @@ def winding_fill(xyz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
         for y in range(r_lo, r_hi):
             span[y, 0], span[y, 1] = WS, -1
         for k in range(n):
-            e = chain_e[k]
-            i, j = edges[e, 0], edges[e, 1]
-            ya, yb = xyz[i, 1], xyz[j, 1]
+            ya, yb = chain_seg[k, 1], chain_seg[k, 3]
             if ya == yb:
                 continue
             y0, y1 = (ya, yb) if ya < yb else (yb, ya)
@@ -224,7 +224,7 @@ def winding_fill(xyz, edges, chain_e, chain_c, n, H, W, S, acc, span, buf, cov):
             hi = min(r_hi - 1, math.ceil(y1) - 1)
             if lo > hi:
                 continue
-            xa, xb = xyz[i, 0], xyz[j, 0]
+            xa, xb = chain_seg[k, 0], chain_seg[k, 2]
             if xa >= WS - 1 and xb >= WS - 1:
                 continue
             val = -chain_c[k] if yb > ya else chain_c[k]
@@ -341,23 +341,25 @@ def _project(X, K, k, S, uvz, xyz):
 
 
 @nb.njit(cache=True, parallel=True)
-def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, idx, buf, H, W, S, fx, fy, tw, pix, Js, geo):
-    """Outline samples (module docstring) of the edges ``idx`` (those of the visible chunks,
-    :func:`chunk_items`): for each, its pixel index y*W+x and Js (9,), the derivative of that pixel's
+def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edges, vis, buf, H, W, S, fx, fy, tw,
+                 pix, Js, geo):
+    """Outline samples (module docstring) of the edges of the visible chunks ``vis``: for each, its
+    pixel index y*W+x and Js (9,), the derivative of that pixel's
     coverage w.r.t. the increment x, from the per-link twists ``tw`` (L, 9, 6): dX/dx_c = omega_c x X
     + v_c, and geo (5,): its point u, v, outward normal and length ds.
     A manifold edge is a candidate where its two triangles (``edge_face``) fold to one side of it: from
     their projected-area signs ``fs`` (:func:`face_signs`) and ``edge_fold`` (:func:`edge_folds`: the
     product of the directions in which they run it; 0: not manifold), before any of its vertices is read.
     Writes up to len(pix) samples and returns their number (len(pix) when they did not fit).  The
-    edges are processed in NBLOCK parallel blocks, each into its own share of the output, then packed
-    in block order (so the result does not depend on the thread count)."""
+    edges are processed in NBLOCK parallel blocks of the edge list, each into its own share of the
+    output, then packed in block order: edge order (so the result does not depend on the thread count)."""
     cap = pix.shape[0] // NBLOCK
-    step = (len(idx) + NBLOCK - 1) // NBLOCK
+    n_edges = chunk_edges[len(chunk_edges) - 1]
+    step = (n_edges + NBLOCK - 1) // NBLOCK
     counts = np.zeros(NBLOCK, np.int64)
     for b in nb.prange(NBLOCK):
-        counts[b] = _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, idx, b * step,
-                                min(len(idx), (b + 1) * step), buf, H, W, S, fx, fy, tw, pix, Js, geo, b * cap, cap)
+        counts[b] = _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edges, vis, b * step,
+                                min(n_edges, (b + 1) * step), buf, H, W, S, fx, fy, tw, pix, Js, geo, b * cap, cap)
     n = 0
     for b in range(NBLOCK):
         if counts[b] >= cap:
@@ -378,97 +380,95 @@ def edge_folds(opp, edge_face_sign):
     return np.ascontiguousarray(np.where(opp[:, 1] >= 0, prod, 0), dtype=np.int8)
 
 
-def chunk_items(offsets, vis):
-    """Indices of the items (faces, edges) of the visible chunks ``vis``."""
-    return _chunk_range(offsets, np.ascontiguousarray(vis, dtype=np.bool_))
-
-
 @nb.njit(cache=True)
-def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, idx, lo_e, hi_e, buf, H, W, S, fx, fy,
-                tw, pix, Js, geo, base, cap):
-    """Outline samples of the edges idx[lo_e:hi_e], written from index ``base``; returns their number
-    (``cap`` when they did not fit)."""
+def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edges, vis, lo_e, hi_e, buf, H, W, S,
+                fx, fy, tw, pix, Js, geo, base, cap):
+    """Outline samples of the edges lo_e..hi_e-1 of the visible chunks, written from index ``base``;
+    returns their number (``cap`` when they did not fit)."""
     n = 0
     eps = 1.0 / S
-    for ii in range(lo_e, hi_e):
-        e = idx[ii]
-        # manifold edge: an outline candidate only if both triangles fold to one side of it, i.e. the
-        # opposite vertices are not on opposite sides: sign(A_1) sign(A_2) s_1 s_2 >= 0, where A_k is the
-        # area of triangle k in its own order and s_k = +-1 says which way it runs the edge (edge_fold:
-        # s_1 s_2); where a sign is not clear of rounding (0), the opposite vertices are projected below
-        geometric = False
-        p = edge_fold[e]
-        if p != 0:
-            g = fs[edge_face[e, 0]] * fs[edge_face[e, 1]]
-            if g == 0:
-                geometric = True
-            elif g * p < 0:
-                continue
-        i, j = edges[e, 0], edges[e, 1]
-        za, zb = uvz[i, 2], uvz[j, 2]
-        if za <= ZNEAR or zb <= ZNEAR:
+    for ch in range(len(vis)):
+        e_lo, e_hi = max(chunk_edges[ch], lo_e), min(chunk_edges[ch + 1], hi_e)
+        if not vis[ch] or e_lo >= e_hi:
             continue
-        ua, vA, ub, vB = uvz[i, 0], uvz[i, 1], uvz[j, 0], uvz[j, 1]
-        if (ua < -1 and ub < -1) or (vA < -1 and vB < -1) or (ua > W and ub > W) or (vA > H and vB > H):
-            continue
-        dx, dy = ub - ua, vB - vA
-        if geometric:
-            k1, k2 = opp[e, 0], opp[e, 1]
-            s1 = dx * (uvz[k1, 1] - vA) - dy * (uvz[k1, 0] - ua)
-            s2 = dx * (uvz[k2, 1] - vA) - dy * (uvz[k2, 0] - ua)
-            if s1 * s2 < 0:
+        for e in range(e_lo, e_hi):
+            # manifold edge: an outline candidate only if both triangles fold to one side of it, i.e. the
+            # opposite vertices are not on opposite sides: sign(A_1) sign(A_2) s_1 s_2 >= 0, where A_k is the
+            # area of triangle k in its own order and s_k = +-1 says which way it runs the edge (edge_fold:
+            # s_1 s_2); where a sign is not clear of rounding (0), the opposite vertices are projected below
+            geometric = False
+            p = edge_fold[e]
+            if p != 0:
+                g = fs[edge_face[e, 0]] * fs[edge_face[e, 1]]
+                if g == 0:
+                    geometric = True
+                elif g * p < 0:
+                    continue
+            i, j = edges[e, 0], edges[e, 1]
+            za, zb = uvz[i, 2], uvz[j, 2]
+            if za <= ZNEAR or zb <= ZNEAR:
                 continue
-        L = math.sqrt(dx * dx + dy * dy)
-        if L < 1e-9:
-            continue
-        # the part of the segment inside the crop (+1 px), then one sample per cell of length
-        t0, t1 = 0.0, 1.0
-        for p0, d, lo, hi in ((ua, dx, -1.0, W + 0.0), (vA, dy, -1.0, H + 0.0)):
-            if abs(d) < 1e-12:
+            ua, vA, ub, vB = uvz[i, 0], uvz[i, 1], uvz[j, 0], uvz[j, 1]
+            if (ua < -1 and ub < -1) or (vA < -1 and vB < -1) or (ua > W and ub > W) or (vA > H and vB > H):
                 continue
-            a, b = (lo - p0) / d, (hi - p0) / d
-            if a > b:
-                a, b = b, a
-            t0, t1 = max(t0, a), min(t1, b)
-        if t1 <= t0:
-            continue
-        nx, ny = -dy / L, dx / L
-        m = int(math.ceil(L * (t1 - t0) * S))
-        ds = L * (t1 - t0) / m
-        l = vlink[i]
-        for k in range(m):
-            t = t0 + (t1 - t0) * (k + 0.5) / m
-            u = ua + t * dx
-            v = vA + t * dy
-            px = int(math.floor(u + 0.5))
-            py = int(math.floor(v + 0.5))
-            if px < 0 or py < 0 or px >= W or py >= H:
+            dx, dy = ub - ua, vB - vA
+            if geometric:
+                k1, k2 = opp[e, 0], opp[e, 1]
+                s1 = dx * (uvz[k1, 1] - vA) - dy * (uvz[k1, 0] - ua)
+                s2 = dx * (uvz[k2, 1] - vA) - dy * (uvz[k2, 0] - ua)
+                if s1 * s2 < 0:
+                    continue
+            L = math.sqrt(dx * dx + dy * dy)
+            if L < 1e-9:
                 continue
-            cp = _covered(buf, u + eps * nx, v + eps * ny, S)
-            cm = _covered(buf, u - eps * nx, v - eps * ny, S)
-            if cp == cm:
+            # the part of the segment inside the crop (+1 px), then one sample per cell of length
+            t0, t1 = 0.0, 1.0
+            for p0, d, lo, hi in ((ua, dx, -1.0, W + 0.0), (vA, dy, -1.0, H + 0.0)):
+                if abs(d) < 1e-12:
+                    continue
+                a, b = (lo - p0) / d, (hi - p0) / d
+                if a > b:
+                    a, b = b, a
+                t0, t1 = max(t0, a), min(t1, b)
+            if t1 <= t0:
                 continue
-            if n >= cap:
-                return n
-            ox, oy = (-nx, -ny) if cp else (nx, ny)       # outward normal: toward the uncovered side
-            s = t * za / ((1.0 - t) * zb + t * za)        # perspective-correct 3-D parameter
-            P0 = (1.0 - s) * X[i, 0] + s * X[j, 0]
-            P1 = (1.0 - s) * X[i, 1] + s * X[j, 1]
-            P2 = (1.0 - s) * X[i, 2] + s * X[j, 2]
-            iz = 1.0 / P2
-            w0 = ds * ox * fx * iz
-            w1 = ds * oy * fy * iz
-            w2 = -ds * (ox * fx * P0 + oy * fy * P1) * iz * iz
-            o = base + n
-            pix[o] = py * W + px
-            geo[o, 0], geo[o, 1], geo[o, 2], geo[o, 3], geo[o, 4] = u, v, ox, oy, ds
-            for c in range(9):
-                o0, o1, o2 = tw[l, c, 0], tw[l, c, 1], tw[l, c, 2]
-                d0 = o1 * P2 - o2 * P1 + tw[l, c, 3]
-                d1 = o2 * P0 - o0 * P2 + tw[l, c, 4]
-                d2 = o0 * P1 - o1 * P0 + tw[l, c, 5]
-                Js[o, c] = w0 * d0 + w1 * d1 + w2 * d2
-            n += 1
+            nx, ny = -dy / L, dx / L
+            m = int(math.ceil(L * (t1 - t0) * S))
+            ds = L * (t1 - t0) / m
+            l = vlink[i]
+            for k in range(m):
+                t = t0 + (t1 - t0) * (k + 0.5) / m
+                u = ua + t * dx
+                v = vA + t * dy
+                px = int(math.floor(u + 0.5))
+                py = int(math.floor(v + 0.5))
+                if px < 0 or py < 0 or px >= W or py >= H:
+                    continue
+                cp = _covered(buf, u + eps * nx, v + eps * ny, S)
+                cm = _covered(buf, u - eps * nx, v - eps * ny, S)
+                if cp == cm:
+                    continue
+                if n >= cap:
+                    return n
+                ox, oy = (-nx, -ny) if cp else (nx, ny)       # outward normal: toward the uncovered side
+                s = t * za / ((1.0 - t) * zb + t * za)        # perspective-correct 3-D parameter
+                P0 = (1.0 - s) * X[i, 0] + s * X[j, 0]
+                P1 = (1.0 - s) * X[i, 1] + s * X[j, 1]
+                P2 = (1.0 - s) * X[i, 2] + s * X[j, 2]
+                iz = 1.0 / P2
+                w0 = ds * ox * fx * iz
+                w1 = ds * oy * fy * iz
+                w2 = -ds * (ox * fx * P0 + oy * fy * P1) * iz * iz
+                o = base + n
+                pix[o] = py * W + px
+                geo[o, 0], geo[o, 1], geo[o, 2], geo[o, 3], geo[o, 4] = u, v, ox, oy, ds
+                for c in range(9):
+                    o0, o1, o2 = tw[l, c, 0], tw[l, c, 1], tw[l, c, 2]
+                    d0 = o1 * P2 - o2 * P1 + tw[l, c, 3]
+                    d1 = o2 * P0 - o0 * P2 + tw[l, c, 4]
+                    d2 = o0 * P1 - o1 * P0 + tw[l, c, 5]
+                    Js[o, c] = w0 * d0 + w1 * d1 + w2 * d2
+                n += 1
     return n
 
 

@@ -209,11 +209,10 @@ class MeshRenderer:
         self._memo = None
         self._gn_scratch = {}     # (H, W) -> Gauss-Newton scratch buffers, kept zero between calls
         self._fill_scratch = {}   # (H, W) -> winding-fill accumulator and row spans, accumulator kept zero
-        ms = self.meshes          # the silhouette fill's chain: coefficients (kept zero), edges, their coefficients
-        self._chain = (np.zeros(len(ms.edges), np.int32), np.empty(len(ms.edges), np.int32),
+        ms = self.meshes          # the silhouette fill's chain: coefficients (kept zero), edges' end points, coefficients
+        self._chain = (np.zeros(len(ms.edges), np.int32), np.empty((len(ms.edges), 4)),
                        np.empty(len(ms.edges), np.int32))
         self._edge_fold = mk.edge_folds(ms.opp, ms.edge_face_sign)   # the outline sampling's fold test
-        self._visible_edges = {}  # visible chunks -> their edges (the same few sets recur)
         self._drawn = {}          # the last two silhouettes gauss_newton drew: (state, K, H, W) -> pose and raster
         if meshes is None:
             self._cull_open_links()
@@ -299,9 +298,9 @@ class MeshRenderer:
             if scratch is None:
                 scratch = self._fill_scratch[(H, W)] = (np.zeros((H * S, W * S), np.int16),
                                                         np.empty((H * S, 2), np.int64))
-            n = mk.contour_chain(w, ms.face_edge, ms.face_edge_sign, coef, ce, cc)
+            n = mk.contour_chain(w, ms.face_edge, ms.face_edge_sign, ms.edges, xyz, coef, ce, cc)
             cov = np.empty((H, W))
-            mk.winding_fill(xyz, ms.edges, ce, cc, n, H, W, S, *scratch, buf, cov)
+            mk.winding_fill(ce, cc, n, H, W, S, *scratch, buf, cov)
         if full:
             cov = np.empty((H, W))
             mk.coverage(buf, H, W, S, cov)
@@ -312,18 +311,12 @@ class MeshRenderer:
         triangles' area signs, from :meth:`_raster`)."""
         cap = 64 * (H + W) * self.S
         ms = self.meshes
-        key = vis.tobytes()
-        idx = self._visible_edges.get(key)
-        if idx is None:
-            if len(self._visible_edges) >= 64:
-                self._visible_edges.clear()
-            idx = self._visible_edges[key] = mk.chunk_items(ms.chunk_edges, vis)
         while True:
             pix = np.empty(cap, np.int64)
             Js = np.empty((cap, 9))
             geo = np.empty((cap, 5))
-            n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, self._edge_fold, idx, buf,
-                                H, W, self.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
+            n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, self._edge_fold, ms.chunk_edges,
+                                vis, buf, H, W, self.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
             if n < cap:
                 return n, pix, Js, geo
             cap *= 4
