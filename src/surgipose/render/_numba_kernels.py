@@ -740,19 +740,21 @@ class PosedRenderFn(torch.autograd.Function):
         qn = q.detach().double().numpy()
         Kn = np.ascontiguousarray(K.detach().double().numpy())
         T_sl, screws = model.fk_links_jac(qn, links)
-        Tp = T_sl[:, li]                                                   # (B, P, 4, 4)
-        a_s = np.einsum("bpij,pj->bpi", Tp[..., :3, :3], a_l) + Tp[..., :3, 3]
-        b_s = np.einsum("bpij,pj->bpi", Tp[..., :3, :3], b_l) + Tp[..., :3, 3]
-        R, t = Tn[:, :3, :3], Tn[:, None, :3, 3]
-        A = np.ascontiguousarray(np.einsum("bij,bpj->bpi", R, a_s) + t)
-        Bv = np.ascontiguousarray(np.einsum("bij,bpj->bpi", R, b_s) + t)
-        nB = A.shape[0]
+        nB, R = len(Tn), Tn[:, :3, :3]
+        A, Bv = np.empty((nB, len(li), 3)), np.empty((nB, len(li), 3))
+        _cone_ends(np.ascontiguousarray(T_sl), li, a_l, b_l, np.ascontiguousarray(R),
+                   np.ascontiguousarray(Tn[:, :3, 3]), np.zeros((1, 1, 9, 6)), False, A, Bv, np.zeros((1, 1, 6, 9)))
+        ctx.geo = None
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:       # the ends in the shaft frame, for backward
+            Tp = T_sl[:, li]                                               # (B, P, 4, 4)
+            a_s = np.einsum("bpij,pj->bpi", Tp[..., :3, :3], a_l) + Tp[..., :3, 3]
+            b_s = np.einsum("bpij,pj->bpi", Tp[..., :3, :3], b_l) + Tp[..., :3, 3]
+            ctx.geo = (R, a_s, b_s, screws, li)
         F = 0.5 * (Kn[:, 0, 0] + Kn[:, 1, 1])
         outs, state = _run_forward(A, Bv, np.broadcast_to(RA, (nB, len(RA))).copy(),
                                    np.broadcast_to(RB, (nB, len(RB))).copy(), Kn, F, col, prt, H, W, sigma, tau,
                                    want_parts, want_rgb, want_depth, tail)
         ctx.state = state
-        ctx.geo = (R, a_s, b_s, screws, li)
         ctx.dtype = T.dtype
         empty = torch.zeros(0, dtype=T.dtype)
         return tuple(torch.from_numpy(o).to(T.dtype) if o is not None else empty for o in outs)
