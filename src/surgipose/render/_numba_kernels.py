@@ -651,7 +651,8 @@ def _footprints(A, Bv, RA, RB, K, H, W, sigma, margin=None):
     off-axis ellipse elongation (|p|^2 / z^2), plus ``margin`` px (default 10 sigma + 2 px)."""
     shape = A.shape[:2]
     fp = np.empty(shape + (6,))
-    c = lambda x, sh: np.ascontiguousarray(np.broadcast_to(x, sh), dtype=np.float64)
+    c = lambda x, sh: (x if x.shape == sh and x.dtype == np.float64 and x.flags.c_contiguous
+                       else np.ascontiguousarray(np.broadcast_to(x, sh), dtype=np.float64))
     _footprints_kernel(c(A, shape + (3,)), c(Bv, shape + (3,)), c(RA, shape), c(RB, shape), c(K, (shape[0], 3, 3)),
                        10.0 * sigma + 2.0 if margin is None else float(margin), fp)
     return fp
@@ -834,9 +835,10 @@ def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, 
         else np.zeros((1, 1, 9, 6))
     _cone_ends(np.ascontiguousarray(T_sl), li, a_l, b_l, R0, t0, tw, bool(want_j), A, Bv, M)
     H, W = mask.shape
-    Kn = np.broadcast_to(K, (nB, 3, 3))
-    RAb = np.ascontiguousarray(np.broadcast_to(RA, (nB, P)))
-    RBb = np.ascontiguousarray(np.broadcast_to(RB, (nB, P)))
+    one = nB == 1                   # (a single state: views, not broadcasts; the same values)
+    Kn = K[None] if one and K.ndim == 2 else np.broadcast_to(K, (nB, 3, 3))
+    RAb = np.ascontiguousarray(RA[None] if one and RA.ndim == 1 else np.broadcast_to(RA, (nB, P)))
+    RBb = np.ascontiguousarray(RB[None] if one and RB.ndim == 1 else np.broadcast_to(RB, (nB, P)))
     fp = _footprints(A, Bv, RAb, RBb, Kn, H, W, sigma)
     alpha = np.zeros((nB, H, W))
     JtJ = np.zeros((nB, H, 9, 9))
