@@ -313,6 +313,12 @@ def test_lm_joint_prior_holds_joints(tool):
                      LMConfig(max_iters=8, w_prior_q=1e3))
     assert np.abs(free.q[0].numpy() - qgt).max() < 0.05
     assert np.abs(held.q[0].numpy() - q0).max() < 0.01
+    # without the final terms (the tracker's start and cost-only calls): the same fit, no terms
+    bare = refine_lm(tool_renderer(tool), tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), LMConfig(max_iters=8),
+                     terms=False)
+    assert bare.terms == {} and "hard_iou" in free.terms
+    assert torch.equal(bare.T_camera_shaft, free.T_camera_shaft) and torch.equal(bare.q, free.q)
+    assert torch.equal(bare.loss, free.loss) and np.array_equal(bare.history, free.history)
 
 
 def test_lm_rotation_prior_holds_the_rotation(tool):

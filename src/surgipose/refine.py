@@ -323,10 +323,13 @@ def _terms_np(alphas, prep) -> dict:
 
 
 def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tensor, q0: torch.Tensor,
-              cfg: LMConfig | None = None) -> RefineResult:
+              cfg: LMConfig | None = None, terms: bool = True) -> RefineResult:
     """Refine ONE hypothesis (T0 (4,4) or (1,4,4), q0 (3,)) with Levenberg-Marquardt.  With
     ``cfg.w_prior_q > 0`` the joints are pulled toward their starting value q0 (projected), with
-    ``cfg.w_prior_rot > 0`` the rotation toward T0's; the reported loss is the image cost alone."""
+    ``cfg.w_prior_rot > 0`` the rotation toward T0's; the reported loss is the image cost alone.
+    ``terms`` False: the result's ``terms`` (silhouette terms, hard IoU) are left empty, for callers
+    that use only the state, the loss and the history."""
+    want_terms = terms
     cfg = cfg or LMConfig()
     dtype = torch.float64
     T0 = torch.as_tensor(T0, dtype=dtype).reshape(4, 4)
@@ -447,14 +450,15 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 reason = "converged"
                 break
         # silhouette terms and the hard IoU of the last crop at the final state, from its render
-        if analytic:
+        terms = {}
+        if want_terms and analytic:
             terms = _terms_np([al.numpy() for al in alphas], prep)
-        else:
-            terms = {}
+        elif want_terms:
             for al, (_, o) in zip(alphas, views):
                 for k, v in loss_terms(RenderOutput(al[None], None, None, None), o, LossWeights(rgb=0.0)).items():
                     terms[k] = terms.get(k, 0.0) + v / nv
-        terms["hard_iou"] = torch.tensor([hard_iou_of(alphas[-1], views[-1][1])])
+        if want_terms:
+            terms["hard_iou"] = torch.tensor([hard_iou_of(alphas[-1], views[-1][1])])
     Tc, qc = torch.as_tensor(Tc), torch.as_tensor(qc)
     ok = np.array([math.isfinite(cost) and bool(torch.isfinite(Tc).all()) and float(Tc[2, 3]) > 0])
     # loss: the image residual cost alone (no prior, no contour term), comparable across calls

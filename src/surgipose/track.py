@@ -607,7 +607,7 @@ def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg
         S0[:3, 3] += step
     else:
         S0, qs0 = T_pred, prev[1]
-    r = refine_lm(renderer, model, Ks, obs, torch.tensor(S0), torch.tensor(qs0), cfg.lm)
+    r = refine_lm(renderer, model, Ks, obs, torch.tensor(S0), torch.tensor(qs0), cfg.lm, terms=False)
     if not r.ok[0]:
         return T_pred, prev[1], None
     S1, qs1 = r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy()
@@ -615,8 +615,8 @@ def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg
         return T_pred, prev[1], (S1, qs1)
     cands = [(T_pred, prev[1]), (prev[0] @ np.linalg.inv(search[0]) @ S1, prev[1] + (qs1 - search[1]))]
     cost0 = replace(cfg.exact_lm, max_iters=0)
-    costs = [float(refine_lm(fine, model, Ks[-1:], obs[-1:], torch.tensor(T), torch.tensor(q), cost0).history[0, 0])
-             for T, q in cands]          # judged on the distal crop (the wrist and jaws: where they differ)
+    costs = [float(refine_lm(fine, model, Ks[-1:], obs[-1:], torch.tensor(T), torch.tensor(q), cost0,
+                             terms=False).history[0, 0]) for T, q in cands]          # judged on the distal crop (the wrist and jaws: where they differ)
     T, q = cands[int(np.argmin(costs))]
     return T, q, (S1, qs1)
 
