@@ -22,13 +22,29 @@ N_PARTS = 4
 CUT = 16.0      # a primitive whose edge is more than CUT sigma away (coverage < 1.1e-7) is skipped
 
 
+@nb.njit(cache=True, inline="always")
+def _cone_consts(A, Bv, RA, RB, bi):
+    """The per-primitive terms of state bi that do not depend on the pixel -> C (P, 11) =
+    (a, u = b - a, a.a, a.u, u.u, r_a, r_b), made once per state (or row) for :func:`_prim`."""
+    C = np.empty((A.shape[1], 11))
+    for i in range(A.shape[1]):
+        ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
+        ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
+        C[i, 0], C[i, 1], C[i, 2], C[i, 3], C[i, 4], C[i, 5] = ax, ay, az, ux, uy, uz
+        C[i, 6] = ax * ax + ay * ay + az * az
+        C[i, 7] = ax * ux + ay * uy + az * uz
+        C[i, 8] = ux * ux + uy * uy + uz * uz
+        C[i, 9], C[i, 10] = RA[bi, i], RB[bi, i]
+    return C
+
+
 @nb.njit(cache=True, fastmath=False, inline="always")
-def _prim(dx, dy, dz, ax, ay, az, ux, uy, uz, ra, rb, f, sigma):
-    da = dx * ax + dy * ay + dz * az
-    du = dx * ux + dy * uy + dz * uz
-    aa = ax * ax + ay * ay + az * az
-    au = ax * ux + ay * uy + az * uz
-    uu = ux * ux + uy * uy + uz * uz
+def _prim(dx, dy, dz, C, i):
+    """Primitive i (its :func:`_cone_consts` row) seen along the unit ray d: the closest approach of
+    the ray to its axis -> (d.a, d.u, den, s, interior, t, dist2, dist, r)."""
+    da = dx * C[i, 0] + dy * C[i, 1] + dz * C[i, 2]
+    du = dx * C[i, 3] + dy * C[i, 4] + dz * C[i, 5]
+    aa, au, uu = C[i, 6], C[i, 7], C[i, 8]
     den = uu - du * du
     if den < 1e-18:
         den = 1e-18
@@ -46,8 +62,32 @@ def _prim(dx, dy, dz, ax, ay, az, ux, uy, uz, ra, rb, f, sigma):
     if dist2 < 1e-18:
         dist2 = 1e-18
     dist = math.sqrt(dist2)
-    r = ra + s * (rb - ra)
+    r = C[i, 9] + s * (C[i, 10] - C[i, 9])
     return da, du, den, s, interior, t, dist2, dist, r
+
+
+@nb.njit(cache=True, inline="always")
+def _cover(C, i, dx, dy, dz, f, sigma, st):
+    """Coverage of primitive i at this pixel with its intermediates st[i, :10] = (s, interior, t,
+    dist2, dist, r, da, du, den, e), or -1 where it is dropped (behind the camera, or its edge more
+    than CUT sigma away)."""
+    da, du, den, s, interior, t, dist2, dist, r = _prim(dx, dy, dz, C, i)
+    if t <= 1e-6:
+        return -1.0
+    e = (r - dist) * f / t
+    if e < -CUT * sigma:
+        return -1.0
+    st[i, 0] = s
+    st[i, 1] = interior
+    st[i, 2] = t
+    st[i, 3] = dist2
+    st[i, 4] = dist
+    st[i, 5] = r
+    st[i, 6] = da
+    st[i, 7] = du
+    st[i, 8] = den
+    st[i, 9] = e
+    return 1.0 / (1.0 + math.exp(-e / sigma))
 
 
 @nb.njit(cache=True, inline="always")
@@ -126,41 +166,25 @@ def _ray(Kinv, bi, x, y):
 
 
 @nb.njit(cache=True, inline="always")
-def _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st):
-    """Forward model of one pixel over its active primitives: coverage al, front depth z, shading sh
-    and the intermediates st[i] = (s, interior, t, dist2, dist, r, da, du, den, e, h2>0, q<1) that the
-    backward pass needs.  Primitives that cover the pixel by less than sigmoid(-CUT) (or lie behind
-    the camera) are dropped from act.  Returns (alpha, reference depth of the most-covering
-    primitive, number of primitives kept)."""
+def _eval_pixel(C, act, na, dx, dy, dz, f, sigma, al, z, sh, st):
+    """Forward model of one pixel over its active primitives (``C``: the state's
+    :func:`_cone_consts`): coverage al, front depth z, shading sh and the intermediates st[i] = (s,
+    interior, t, dist2, dist, r, da, du, den, e, h2>0, q<1) that the backward pass needs.  Primitives
+    that cover the pixel by less than sigmoid(-CUT) (or lie behind the camera) are dropped from act.
+    Returns (alpha, reference depth of the most-covering primitive, number of primitives kept)."""
     prod = 1.0
     zref = 0.0
     amax = -1.0
     nk = 0
     for k in range(na):
         i = act[k]
-        ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
-        ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
-        da, du, den, s, interior, t, dist2, dist, r = _prim(dx, dy, dz, ax, ay, az, ux, uy, uz,
-                                                             RA[bi, i], RB[bi, i], f, sigma)
-        if t <= 1e-6:
-            continue
-        e = (r - dist) * f / t
-        if e < -CUT * sigma:
+        a_ = _cover(C, i, dx, dy, dz, f, sigma, st)
+        if a_ < 0.0:
             continue
         act[nk] = i
         nk += 1
-        st[i, 0] = s
-        st[i, 1] = interior
-        st[i, 2] = t
-        st[i, 3] = dist2
-        st[i, 4] = dist
-        st[i, 5] = r
-        st[i, 6] = da
-        st[i, 7] = du
-        st[i, 8] = den
-        st[i, 9] = e
-        a_ = 1.0 / (1.0 + math.exp(-e / sigma))
         al[i] = a_
+        t, dist2, r = st[i, 2], st[i, 3], st[i, 5]
         h2 = r * r - dist2
         st[i, 10] = 1.0 if h2 > 0.0 else 0.0
         if h2 < 0.0:
@@ -179,46 +203,34 @@ def _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
 
 
 @nb.njit(cache=True, inline="always")
-def _cone_consts(A, Bv, RA, RB, bi, C):
-    """Per-primitive terms of :func:`_prim` that do not depend on the pixel, for state bi: C (P, 11) =
-    (a, u = b - a, a.a, a.u, u.u, r_a, r_b), computed as :func:`_prim` computes them."""
-    for i in range(A.shape[1]):
-        ax, ay, az = A[bi, i, 0], A[bi, i, 1], A[bi, i, 2]
-        ux, uy, uz = Bv[bi, i, 0] - ax, Bv[bi, i, 1] - ay, Bv[bi, i, 2] - az
-        C[i, 0], C[i, 1], C[i, 2], C[i, 3], C[i, 4], C[i, 5] = ax, ay, az, ux, uy, uz
-        C[i, 6] = ax * ax + ay * ay + az * az
-        C[i, 7] = ax * ux + ay * uy + az * uz
-        C[i, 8] = ux * ux + uy * uy + uz * uz
-        C[i, 9], C[i, 10] = RA[bi, i], RB[bi, i]
+def _eval_pixel_sil(C, act, na, dx, dy, dz, f, sigma, al, st):
+    """:func:`_eval_pixel` for the silhouette alone (the Gauss-Newton pass without colour): the same
+    coverage al and intermediates st[i, :10], without depth and shading.  Returns (alpha, number of
+    primitives kept)."""
+    prod = 1.0
+    nk = 0
+    for k in range(na):
+        i = act[k]
+        a_ = _cover(C, i, dx, dy, dz, f, sigma, st)
+        if a_ < 0.0:
+            continue
+        act[nk] = i
+        nk += 1
+        al[i] = a_
+        prod *= 1.0 - a_
+    return 1.0 - prod, nk
 
 
 @nb.njit(cache=True, inline="always")
 def _alpha_pixel(C, act, na, dx, dy, dz, f, sigma, cut):
     """Silhouette coverage only (the scoring path: no depth, occlusion or shading); a primitive whose
-    edge is more than ``cut`` sigma away is dropped.  ``C``: :func:`_cone_consts` of the state (the
-    arithmetic of :func:`_prim`, with its pixel-independent terms made once)."""
+    edge is more than ``cut`` sigma away is dropped.  ``C``: :func:`_cone_consts` of the state."""
     prod = 1.0
     for k in range(na):
         i = act[k]
-        da = dx * C[i, 0] + dy * C[i, 1] + dz * C[i, 2]
-        du = dx * C[i, 3] + dy * C[i, 4] + dz * C[i, 5]
-        aa, au, uu = C[i, 6], C[i, 7], C[i, 8]
-        den = uu - du * du
-        if den < 1e-18:
-            den = 1e-18
-        sr = (da * du - au) / den
-        s = sr
-        if sr <= 0.0:
-            s = 0.0
-        elif sr >= 1.0:
-            s = 1.0
-        t = da + s * du
+        _, _, _, _, _, t, _, dist, r = _prim(dx, dy, dz, C, i)
         if t > 1e-6:
-            dist2 = aa + 2.0 * s * au + s * s * uu - t * t
-            if dist2 < 1e-18:
-                dist2 = 1e-18
-            r = C[i, 9] + s * (C[i, 10] - C[i, 9])
-            e = (r - math.sqrt(dist2)) * f / t
+            e = (r - dist) * f / t
             if e > -cut * sigma:
                 prod *= 1.0 - 1.0 / (1.0 + math.exp(-e / sigma))
     return 1.0 - prod
@@ -254,59 +266,6 @@ def _shade_sum(al, E, S, sh, color, act, na):
 
 
 @nb.njit(cache=True, inline="always")
-def _eval_pixel_sil(C, act, na, dx, dy, dz, f, sigma, al, st):
-    """:func:`_eval_pixel` for the silhouette alone (the Gauss-Newton pass without colour): the same
-    coverage al and intermediates st[i, :10], without depth and shading; ``C``: :func:`_cone_consts`.
-    Returns (alpha, number of primitives kept)."""
-    prod = 1.0
-    nk = 0
-    for k in range(na):
-        i = act[k]
-        da = dx * C[i, 0] + dy * C[i, 1] + dz * C[i, 2]
-        du = dx * C[i, 3] + dy * C[i, 4] + dz * C[i, 5]
-        aa, au, uu = C[i, 6], C[i, 7], C[i, 8]
-        den = uu - du * du
-        if den < 1e-18:
-            den = 1e-18
-        sr = (da * du - au) / den
-        interior = 1.0
-        s = sr
-        if sr <= 0.0:
-            s = 0.0
-            interior = 0.0
-        elif sr >= 1.0:
-            s = 1.0
-            interior = 0.0
-        t = da + s * du
-        if t <= 1e-6:
-            continue
-        dist2 = aa + 2.0 * s * au + s * s * uu - t * t
-        if dist2 < 1e-18:
-            dist2 = 1e-18
-        dist = math.sqrt(dist2)
-        r = C[i, 9] + s * (C[i, 10] - C[i, 9])
-        e = (r - dist) * f / t
-        if e < -CUT * sigma:
-            continue
-        act[nk] = i
-        nk += 1
-        st[i, 0] = s
-        st[i, 1] = interior
-        st[i, 2] = t
-        st[i, 3] = dist2
-        st[i, 4] = dist
-        st[i, 5] = r
-        st[i, 6] = da
-        st[i, 7] = du
-        st[i, 8] = den
-        st[i, 9] = e
-        a_ = 1.0 / (1.0 + math.exp(-e / sigma))
-        al[i] = a_
-        prod *= 1.0 - a_
-    return 1.0 - prod, nk
-
-
-@nb.njit(cache=True, inline="always")
 def _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o):
     """Silhouette coverage of row y of state bi into alpha_o (C: its :func:`_cone_consts`; lo, hi, act:
     the row's scratch)."""
@@ -328,9 +287,8 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
         y = job % H
         f = F[bi]
         al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
+        C = _cone_consts(A, Bv, RA, RB, bi)
         if not (want_parts or want_rgb or want_depth):
-            C = np.empty((P, 11))
-            _cone_consts(A, Bv, RA, RB, bi, C)
             _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
             continue
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
@@ -339,7 +297,7 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
             if na == 0:
                 continue
             dx, dy, dz = _ray(Kinv, bi, x, y)
-            alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+            alpha, zref, na = _eval_pixel(C, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
             if na == 0:
                 continue
             S = _visibility(al, z, act, na, zref, tau, E, clampd)
@@ -370,8 +328,7 @@ def _forward_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, alpha_o):
         act = np.zeros(P, dtype=np.int64)
         lo = np.zeros(P, dtype=np.int64)
         hi = np.zeros(P, dtype=np.int64)
-        C = np.empty((P, 11))
-        _cone_consts(A, Bv, RA, RB, bi, C)
+        C = _cone_consts(A, Bv, RA, RB, bi)
         for y in range(H):
             _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
 
@@ -385,6 +342,7 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau,
         y = job % H
         f = F[bi]
         al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
+        C = _cone_consts(A, Bv, RA, RB, bi)
         Ppart = np.zeros(N_PARTS)
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
@@ -393,7 +351,7 @@ def _backward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau,
                 continue
             dx, dy, dz = _ray(Kinv, bi, x, y)
             # ---- forward recompute
-            alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+            alpha, zref, na = _eval_pixel(C, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
             if na == 0:
                 continue
             S = _visibility(al, z, act, na, zref, tau, E, clampd)
@@ -545,8 +503,7 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
         jtj = np.zeros((9, 9))
         jtr = np.zeros(9)
         cost = 0.0
-        C = np.empty((P, 11))
-        _cone_consts(A, Bv, RA, RB, bi, C)
+        C = _cone_consts(A, Bv, RA, RB, bi)
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(W):
             v = valid[y, x]
@@ -564,7 +521,7 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
             if na > 0:
                 dx, dy, dz = _ray(Kinv, bi, x, y)
                 if use_rgb:
-                    alpha, zref, na = _eval_pixel(A, Bv, RA, RB, bi, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
+                    alpha, zref, na = _eval_pixel(C, act, na, dx, dy, dz, f, sigma, al, z, sh, st)
                 else:
                     alpha, na = _eval_pixel_sil(C, act, na, dx, dy, dz, f, sigma, al, st)
                     zref = 0.0
