@@ -679,8 +679,8 @@ def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tm
 def test_twin_replaces_the_track_only_if_it_still_fits_better_once_both_converge(tmp_path, builtin_tool, video,
                                                                                 monkeypatch):
     """The first frame starts at the truth; the summed tracked costs are made to favour the twin
-    (twin_gain huge). Refined to convergence on the last frame the truth fits better, so the track
-    stays; without that check the twin replaces it."""
+    (twin_gain huge). Refined to convergence on the window's check frames the truth fits better, so
+    the track stays; without that check the twin replaces it."""
     import surgipose.track as trk
     from surgipose.coarse import CoarseResult
     from surgipose.geometry import rotation_angle
@@ -703,6 +703,39 @@ def test_twin_replaces_the_track_only_if_it_still_fits_better_once_both_converge
         trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 8), lambda i: ms[i], out, cfg)
         est = read_csv(out)
         assert (min(roll(est, i) for i in range(8)) > 150.0) if flipped else (max(roll(est, i) for i in range(8)) < 10.0)
+
+
+def test_twin_veto_sums_the_converged_costs_over_the_windows_check_frames(monkeypatch):
+    """The veto compares the two tracks refined to convergence on the first, middle and last frame of
+    the twin's window, in sum: a last frame whose model error favours the twin (as dvrk replay's
+    frame 10 does with exact masks) does not outvote the others; rows without kept crops are skipped,
+    and with one check frame only the last frame decides, as before."""
+    import surgipose.track as trk
+
+    class R:
+        def __init__(self, c):
+            self.loss, self.ok = [c], [True]
+
+    cost = {}                                   # (frame, track) -> converged cost
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: R(cost[(Ks, float(T[0, 0]))]))
+    main, twin = np.eye(4), 2 * np.eye(4)       # told apart by T[0, 0]
+    st = lambda T: (T, np.zeros(3))
+    pending = [{"_state": st(main), "_views": (f, None)} for f in range(5)]
+    pending[3]["_views"] = None                 # no crops kept: not a check frame
+    rows = [(k, ("tracked", twin, np.zeros(3))) for k in range(5)]
+    for f, (a, b) in {0: (1.0, 2.0), 2: (1.0, 1.5), 4: (1.0, 0.8), 3: (9.0, 0.0)}.items():
+        cost[(f, 1.0)], cost[(f, 2.0)] = a, b
+    cfg = trk.TrackConfig()
+    checks = trk._twin_checks(pending, rows, None, (4, None), st(main), st(twin), cfg)
+    assert [c[1][0] for c in checks] == [0, 2, 4]
+    stage = {"optimise": 0.0}
+    assert trk._twin_vetoed(None, None, None, None, checks, cfg, stage)          # 3.0 vs 4.3: the track stays
+    one = trk.TrackConfig(twin_check_frames=1)
+    last = trk._twin_checks(pending, rows, None, (4, None), st(main), st(twin), one)
+    assert [c[1][0] for c in last] == [4] and not trk._twin_vetoed(None, None, None, None, last, one, stage)
+    cost[(0, 2.0)] = 0.5                                                         # now the twin fits better in sum
+    assert not trk._twin_vetoed(None, None, None, None, checks, cfg, stage)
+    assert not trk._twin_vetoed(None, None, None, None, checks, trk.TrackConfig(twin_polish_iters=0), stage)
 
 
 def test_suspect_threshold_follows_what_the_video_costs():

@@ -54,8 +54,11 @@ class TrackConfig:
                                        # are written when it is decided
     twin_gain: float = 0.9             # ... the twin replaces the track when its summed cost is below twin_gain x the track's
     twin_usual_factor: float = 1.5     # ... and its mean cost at most this x the recent tracked frames' median
-    twin_polish_iters: int = 15        # ... and only when, both refined to convergence on the last of those frames
-                                       # (this many LM iterations), the twin still fits it better (0: no check)
+    twin_polish_iters: int = 15        # ... and only when, both refined to convergence (this many LM iterations)
+                                       # on twin_check_frames of those frames, the twin still fits them better in
+                                       # sum (0: no check) ...
+    twin_check_frames: int = 3         # ... the first, the last and evenly between (one frame's model error can
+                                       # favour the twin of an exact mask: dvrk replay frame 10, 8 % lower)
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
     rot_prior: float = 20.0            # the per-frame LMs hold the shaft rotation near its start, weighted by this x
@@ -308,7 +311,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 if (twin["cost"] < cfg.twin_gain * twin["main"]         # the twin explains these frames better
                         and (usual is None                                    # and tracks well
                              or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"]))
-                        and not _twin_vetoed(renderer, fine, model, camera, m, prev, twin["prev"], cfg, stage, views=fv)):
+                        and not _twin_vetoed(renderer, fine, model, camera, _twin_checks(pending, twin["rows"], m, fv, prev,
+                                                                                   twin["prev"], cfg), cfg, stage)):
                     for k, tw in twin["rows"]:
                         _replace_row(model, pending[k], *tw[1:5])
                     prev, vel, search = twin["prev"], twin["vel"], twin["search"]
@@ -550,28 +554,48 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
             float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
 
 
-def _twin_vetoed(renderer, fine, model, camera, mask, main, twin, cfg: TrackConfig, stage, views=None) -> bool:
-    """Whether the main track's state (T, q) on this frame, refined to convergence, fits it better than
-    the twin's refined the same way.  The tracked costs the twin is judged by come from a few LM
+def _twin_checks(pending, rows, mask, views, main, twin, cfg: TrackConfig) -> list:
+    """The frames of a twin's window on which :func:`_twin_vetoed` compares the two, as (mask, views,
+    main state, twin state): this frame (``mask``, ``views``, the track's ``main`` and the ``twin``)
+    and, of the held-back rows ``rows`` ((row index in ``pending``, the twin's fit)), the first and
+    evenly between, up to ``cfg.twin_check_frames`` in all (only rows whose crops were kept)."""
+    n = len(rows)
+    picks = np.unique(np.round(np.linspace(n - 1, 0, max(cfg.twin_check_frames, 1))).astype(int)) if n else []
+    out = []
+    for p in picks:
+        k, tw = rows[p]
+        r = pending[k]
+        if p == n - 1 or r.get("_state") is None or r.get("_views") is None or tw[1] is None:
+            continue
+        out.append((None, r["_views"], r["_state"], (tw[1], tw[2])))
+    return out + [(mask, views, main, twin)]
+
+
+def _twin_vetoed(renderer, fine, model, camera, checks, cfg: TrackConfig, stage) -> bool:
+    """Whether the main track's states, refined to convergence on the frames ``checks`` ((mask, views
+    or None, main state, twin state) each, see :func:`_twin_checks`), fit them at least as well in sum
+    as the twin's refined the same way.  The tracked costs the twin is judged by come from a few LM
     iterations per frame, so they also measure how far each track lags the motion: with exact masks
     a lagging track in the right basin summed 30 % more than its twin (dvrk replay, whose true pose
-    fits 5-30 % better than its twin once converged).  ``views``: the frame's silhouette crops when
-    the caller has them."""
-    if cfg.twin_polish_iters <= 0 or mask is None or main is None:
+    fits 5-30 % better than its twin once converged); and on one frame alone the renderer's model
+    error can favour the twin."""
+    checks = [c for c in checks if c[2] is not None and (c[0] is not None or c[1] is not None)]
+    if cfg.twin_polish_iters <= 0 or not checks:
         return False
     t0 = time.perf_counter()
-    views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
     lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4, w_prior_rot=0.0)
-    costs = []
-    for T, q in (main, twin):
-        try:
-            r = refine_lm(fine if fine is not None else renderer, model, views[0], views[1], torch.as_tensor(T),
-                          torch.as_tensor(q), lm)
-            costs.append(float(r.loss[0]) if r.ok[0] else np.inf)
-        except (RefineError, ValueError):
-            costs.append(np.inf)
+    sums = [0.0, 0.0]
+    for mask, views, main, twin in checks:
+        views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
+        for j, (T, q) in enumerate((main, twin)):
+            try:
+                r = refine_lm(fine if fine is not None else renderer, model, views[0], views[1], torch.as_tensor(T),
+                              torch.as_tensor(q), lm)
+                sums[j] += float(r.loss[0]) if r.ok[0] else np.inf
+            except (RefineError, ValueError):
+                sums[j] += np.inf
     stage["optimise"] += time.perf_counter() - t0
-    return costs[0] <= costs[1]
+    return sums[0] <= sums[1]
 
 
 def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode, views=None):
