@@ -432,6 +432,39 @@ def test_batched_lm_refines_each_hypothesis_on_its_own(tool):
     np.testing.assert_allclose(c1[0], cost[1], rtol=1e-9)
 
 
+def test_fused_silhouette_scores_equal_the_loss_of_the_render(tool):
+    """The coarse scoring's one-pass kernel (no images stored) gives the pixel-averaged loss that
+    ``loss_terms`` / ``total_loss`` give for the render (1 - soft IoU and the squared difference, over
+    the valid pixels, both weights), with and without the tail cut and a valid map; and
+    ``coarse.score`` takes it."""
+    from dataclasses import replace
+
+    from surgipose.coarse import score
+    from surgipose.objective import LossWeights, Observation, loss_terms, total_loss
+    from surgipose.render.base import RenderSettings
+
+    r = PrimitiveRenderer(tool, get_primitives(tool), "numba")
+    T, q, K = _views(tool, 24, 40, seed=11)
+    rng = np.random.default_rng(3)
+    ref = r.render(T[5], q[5], K[5], (40, 40)).alpha[0]
+    mask = torch.tensor(np.roll(ref.numpy() > 0.5, 2, axis=1), dtype=torch.float64)   # a mask near some renders
+    valid = torch.tensor(rng.uniform(size=(40, 40)) > 0.2)
+    w = LossWeights(rgb=0.0, silhouette=0.7, mask_mse=1.3)
+    for tail in (0.0, 1e-3):
+        st = RenderSettings(want_rgb=False, want_parts=False, want_depth=False, tail=tail)
+        for v in (None, valid):
+            obs = Observation(mask, valid=v)
+            want = total_loss(loss_terms(r.render(T, q, K, (40, 40), st), obs, w), w)
+            got = r.silhouette_scores(T, q, K, mask, v, w.silhouette, w.mask_mse, st)
+            np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-10, atol=1e-12)
+            assert float(want.max() - want.min()) > 0.1               # the states differ: not a constant
+        np.testing.assert_allclose(score(r, obs, K, T, q, w, tail=tail).numpy(), got.numpy(), rtol=0, atol=0)
+    torch_r = PrimitiveRenderer(tool, get_primitives(tool), "torch")    # no fused kernel: the render path
+    w0 = replace(w, mask_mse=0.0)
+    np.testing.assert_allclose(score(torch_r, Observation(mask), K[:4], T[:4], q[:4], w0).numpy(),
+                               r.silhouette_scores(T[:4], q[:4], K[:4], mask, None, 0.7, 0.0).numpy(), rtol=1e-5)
+
+
 def test_silhouette_batch_path_and_tail_cut(tool):
     """Silhouette-only renders of many states (the coarse scoring: a kernel parallel over the batch)
     equal one state at a time; ``RenderSettings.tail`` drops only coverage below it, and is refused

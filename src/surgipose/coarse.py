@@ -280,6 +280,9 @@ def score(renderer, obs, K, T, q, weights: LossWeights, chunk: int = 512, tail: 
     out = []
     rgb = obs.rgb is not None and weights.rgb > 0
     st = RenderSettings(want_depth=False, want_parts=False, want_rgb=rgb, tail=0.0 if rgb else tail)
+    if (not rgb and (weights.parts <= 0 or obs.parts is None) and T.device.type == "cpu"
+            and getattr(renderer, "has_silhouette_scores", False)):      # one pass, no images stored
+        return renderer.silhouette_scores(T, q, K, obs.mask, obs.valid, weights.silhouette, weights.mask_mse, st)
     with torch.no_grad():
         for i in range(0, len(T), chunk):
             r = renderer.render(T[i:i + chunk], q[i:i + chunk], K, tuple(obs.mask.shape), st)

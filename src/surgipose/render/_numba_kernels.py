@@ -266,16 +266,18 @@ def _shade_sum(al, E, S, sh, color, act, na):
 
 
 @nb.njit(cache=True, inline="always")
-def _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o):
-    """Silhouette coverage of row y of state bi into alpha_o (C: its :func:`_cone_consts`; lo, hi, act:
-    the row's scratch)."""
+def _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, row_o):
+    """Silhouette coverage of row y of state bi into row_o (W,) (C: its :func:`_cone_consts`; lo, hi,
+    act: the row's scratch) -> the span (xmin, xmax) it may have written (pixels no primitive reaches
+    are left as they are)."""
     xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
     for x in range(xmin, xmax + 1):
         na = _active(lo, hi, x, act)
         if na == 0:
             continue
         dx, dy, dz = _ray(Kinv, bi, x, y)
-        alpha_o[bi, y, x] = _alpha_pixel(C, act, na, dx, dy, dz, f, sigma, cut)
+        row_o[x] = _alpha_pixel(C, act, na, dx, dy, dz, f, sigma, cut)
+    return xmin, xmax
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
@@ -289,7 +291,7 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
         al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
         C = _cone_consts(A, Bv, RA, RB, bi)
         if not (want_parts or want_rgb or want_depth):
-            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
+            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o[bi, y])
             continue
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
@@ -330,7 +332,36 @@ def _forward_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, alpha_o):
         hi = np.zeros(P, dtype=np.int64)
         C = _cone_consts(A, Bv, RA, RB, bi)
         for y in range(H):
-            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o)
+            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o[bi, y])
+
+
+@nb.njit(cache=True, parallel=True, fastmath=False)
+def _score_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, mask, valid, sums_o):
+    """The silhouette's sums against a mask for many states, without the images (the coarse scoring):
+    sums_o[b] = (sum a m v, sum (a - a m) v, sum (a^2 - 2 a m) v) over the pixels state b covers
+    (a: its coverage as :func:`_forward_alpha` draws it; m, v: mask and valid (H, W)).  With the
+    mask's own sum m v and m^2 v they give the IoU's intersection and union and the squared error."""
+    nB, P = A.shape[0], A.shape[1]
+    for bi in nb.prange(nB):
+        f = F[bi]
+        act = np.zeros(P, dtype=np.int64)
+        lo = np.zeros(P, dtype=np.int64)
+        hi = np.zeros(P, dtype=np.int64)
+        row = np.zeros(W)
+        C = _cone_consts(A, Bv, RA, RB, bi)
+        si = su = sq = 0.0
+        for y in range(H):
+            xmin, xmax = _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, row)
+            for x in range(xmin, xmax + 1):
+                a = row[x]
+                if a != 0.0:
+                    am = a * mask[y, x]
+                    v = valid[y, x]
+                    si += am * v
+                    su += (a - am) * v
+                    sq += (a * a - 2.0 * am) * v
+                    row[x] = 0.0
+        sums_o[bi, 0], sums_o[bi, 1], sums_o[bi, 2] = si, su, sq
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
@@ -686,6 +717,42 @@ def _run_backward(state, gAl, gPa, gRgb, gDe):
     return gA.sum(1), gB.sum(1), gRa.sum(1), gRb.sum(1)
 
 
+def _posed_ends(T, q, K, consts):
+    """States (T (B, 4, 4), q (B, 3), K (B, 3, 3), tensors) -> (K, the primitives' end points A, Bv
+    (B, P, 3) in the camera frame, R (B, 3, 3), the links' poses and screws from the FK) as numpy."""
+    model, links, li, a_l, b_l = consts[:5]
+    Tn = T.detach().double().numpy()
+    Kn = np.ascontiguousarray(K.detach().double().numpy())
+    T_sl, screws = model.fk_links_jac(q.detach().double().numpy(), links)
+    nB, R = len(Tn), Tn[:, :3, :3]
+    A, Bv = np.empty((nB, len(li), 3)), np.empty((nB, len(li), 3))
+    _cone_ends(np.ascontiguousarray(T_sl), li, a_l, b_l, np.ascontiguousarray(R),
+               np.ascontiguousarray(Tn[:, :3, 3]), np.zeros((1, 1, 9, 6)), False, A, Bv, np.zeros((1, 1, 6, 9)))
+    return Kn, A, Bv, R, T_sl, screws
+
+
+def silhouette_scores(T, q, K, consts, mask, valid, sigma, tail, w_sil, w_mse):
+    """Forward-only silhouette loss of many states against one mask, the images never stored:
+    w_sil (1 - soft IoU) + w_mse (pixel-averaged squared difference), over the ``valid`` pixels, as
+    :func:`surgipose.objective.loss_terms` / ``total_loss`` give them for the render (T (B, 4, 4),
+    q (B, 3), K (B, 3, 3) tensors; mask, valid (H, W) numpy; ``tail``: see :func:`tail_cut`) -> (B,) numpy."""
+    RA, RB = consts[5], consts[6]
+    Kn, A, Bv = _posed_ends(T, q, K, consts)[:3]
+    nB = len(A)
+    H, W = mask.shape
+    cut, margin = tail_cut(sigma, tail)
+    RA, RB = np.broadcast_to(RA, (nB, len(RA))).copy(), np.broadcast_to(RB, (nB, len(RB))).copy()
+    fp = _footprints(A, Bv, RA, RB, Kn, H, W, sigma, margin)
+    m = np.ascontiguousarray(mask, dtype=np.float64)
+    v = np.ascontiguousarray(valid, dtype=np.float64)
+    sums = np.zeros((nB, 3))
+    _score_alpha(A, Bv, RA, RB, np.linalg.inv(Kn), 0.5 * (Kn[:, 0, 0] + Kn[:, 1, 1]), fp, H, W, float(sigma),
+                 float(cut), m, v, sums)
+    mv, mmv, npx = float((m * v).sum()), float((m * m * v).sum()), max(float(v.sum()), 1.0)
+    union = np.maximum(mv + sums[:, 1], 1e-6)
+    return w_sil * (1.0 - sums[:, 0] / union) + w_mse * (mmv + sums[:, 2]) / npx
+
+
 class PosedRenderFn(torch.autograd.Function):
     """Pose + joints -> images in one step: numpy FK of the primitives, the numba kernels, and the
     chain rule back to T_camera_shaft (as a 4x4 matrix) and q done by hand (joint screws), so the
@@ -694,14 +761,8 @@ class PosedRenderFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, T, q, K, consts, H, W, sigma, tau, want_parts, want_rgb, want_depth, tail=0.0):
         model, links, li, a_l, b_l, RA, RB, col, prt = consts
-        Tn = T.detach().double().numpy()
-        qn = q.detach().double().numpy()
-        Kn = np.ascontiguousarray(K.detach().double().numpy())
-        T_sl, screws = model.fk_links_jac(qn, links)
-        nB, R = len(Tn), Tn[:, :3, :3]
-        A, Bv = np.empty((nB, len(li), 3)), np.empty((nB, len(li), 3))
-        _cone_ends(np.ascontiguousarray(T_sl), li, a_l, b_l, np.ascontiguousarray(R),
-                   np.ascontiguousarray(Tn[:, :3, 3]), np.zeros((1, 1, 9, 6)), False, A, Bv, np.zeros((1, 1, 6, 9)))
+        Kn, A, Bv, R, T_sl, screws = _posed_ends(T, q, K, consts)
+        nB = len(A)
         ctx.geo = None
         if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:       # the ends in the shaft frame, for backward
             Tp = T_sl[:, li]                                               # (B, P, 4, 4)

@@ -130,6 +130,29 @@ class PrimitiveRenderer:
     def has_gauss_newton(self) -> bool:
         return self.backend == "numba"
 
+    @property
+    def has_silhouette_scores(self) -> bool:
+        return self.backend == "numba"
+
+    def silhouette_scores(self, T_camera_shaft, q, K, mask, valid, w_sil: float, w_mse: float,
+                          settings: RenderSettings | None = None) -> torch.Tensor:
+        """Forward-only silhouette loss of B states against one mask (H, W), as ``loss_terms`` /
+        ``total_loss`` give it for their render with ``settings`` (its sigma and tail) and weights
+        w_sil (1 - soft IoU) and w_mse (squared difference) -- but in one kernel pass that never stores
+        the B images (numba backend; CPU tensors) -> (B,) float64."""
+        from ._numba_kernels import silhouette_scores
+
+        s = settings or RenderSettings()
+        T = torch.as_tensor(T_camera_shaft, dtype=torch.float64).reshape(-1, 4, 4)
+        B = T.shape[0]
+        q = torch.as_tensor(q, dtype=torch.float64).expand(B, 3)
+        K = torch.as_tensor(K, dtype=torch.float64)
+        K = K.expand(B, 3, 3) if K.ndim == 2 else K
+        m = torch.as_tensor(mask).double().numpy()
+        v = np.ones_like(m) if valid is None else torch.as_tensor(valid).double().numpy()
+        return torch.from_numpy(silhouette_scores(T.contiguous(), q.contiguous(), K.contiguous(), self._posed_consts(),
+                                                  m, v, s.sigma_px, float(s.tail), float(w_sil), float(w_mse)))
+
     def gauss_newton(self, T0, q0, K, mask, tgt_rgb, valid, w_sil: float, w_rgb: float, want_j: bool = True,
                      sigma_px: float = 0.7, depth_tau: float = 0.5e-3):
         """Normal equations of the pixel residuals w_sil * valid * (alpha - mask) and w_rgb * valid *
