@@ -53,6 +53,8 @@ def main():
     ap.add_argument("--size", default="640x480", help="video size WxH (another camera: a check that nothing is tuned "
                     "to the default one)")
     ap.add_argument("--fx", type=float, default=900.0, help="focal length in pixels (fy = fx, principal point at the centre)")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the synthetic videos (their motion noise, masks, "
+                    "scene): other seeds are other videos of the same trajectories")
     a = ap.parse_args()
     torch.set_num_threads(1)
     model = load_tool(a.tool)
@@ -62,7 +64,8 @@ def main():
     cam = Camera.pinhole(w, h, a.fx, name="bench")
     hdr = ["trajectory", "masks", "ADE_mm", "FDE_mm", "z_mean_mm", "pitch_deg", "yaw_deg", "jaw_deg", "within_5", "twin_5", "reinit", "lost",
            "fps_total", "fps_median"]
-    print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), init={a.init}, per-frame method={a.method}, fine={a.fine}")
+    print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), seed {a.seed}, init={a.init}, per-frame method={a.method}, "
+          f"fine={a.fine}")
     print(" ".join(f"{h:>12}" for h in hdr))
     with tempfile.TemporaryDirectory() as tmp:
         for traj in a.trajectories.split(","):
@@ -72,7 +75,7 @@ def main():
                 if not rep.is_file():
                     print(f"{traj:>12} skipped: {rep} not available")
                     continue
-            paths = render_video(Path(tmp) / traj, model, cam, traj, n_frames=a.frames, seed=1, replay_csv=rep)
+            paths = render_video(Path(tmp) / traj, model, cam, traj, n_frames=a.frames, seed=a.seed, replay_csv=rep)
             gt = read_csv(paths["gt"])
             for mk in a.masks.split(","):
                 ms = MaskSource(Path(paths["video"]).parent / mk)

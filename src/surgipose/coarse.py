@@ -56,7 +56,8 @@ class CoarseConfig:
     fine_candidates: int = 3           # with an exact (fine) renderer: distinct best states it refines
     fine_lm_iters: int = 15            # ... with this many Levenberg-Marquardt iterations each
     joint_search_k: int = 2            # best refined candidates whose wrist / jaws are searched again
-    joint_keep: int = 3                # joint configurations per candidate refined after that search
+    joint_keep: int = 6                # joint configurations per candidate refined after that search (the 25-degree
+                                       # grid's point nearest an open jaw can rank 7th-11th of 197 even at the true shaft pose)
     good_cost: float = 0.003           # a refined candidate this good ends the search early
     retry_cost: float = 0.006          # a winner costing more than this is searched again with the mask's shaft line
     retry_turns_deg: tuple = (30.0, -30.0, 90.0)   # turned by these angles (in order, until one
