@@ -158,6 +158,44 @@ def test_coarse_basin_rate(setup):
     assert ok >= 0.75 * len(frames), ok          # measured: 19/20 on the bench (seed 100)
 
 
+def test_joint_scan_finds_a_jaw_between_the_grid_points(setup):
+    """At the true shaft pose, a jaw the 25-degree grid misses (the open jaw_2 of a random-video frame,
+    dVRK (-36.5, -36.1, 42.1) deg, whose nearest grid point ranked 7th-11th) is found by scanning each
+    joint alone from a start with that jaw closed; from the truth itself the scan moves at most a step."""
+    from dataclasses import replace
+
+    from surgipose.coarse import CoarseConfig, _joint_scan, score
+    from surgipose.crop import make_observation, make_views
+    from surgipose.joints import q_dvrk_to_model
+    from surgipose.render.base import RenderSettings
+
+    model, r, cam = setup
+    Tg, _, _ = _frames(model, cam, 1, seed=11)[0]
+    qg = q_dvrk_to_model(np.radians([-36.5, -36.1, 42.1]))
+    mask = r.render(torch_t(Tg), torch_t(qg), torch_t(cam.K), (cam.height, cam.width),
+                    RenderSettings(want_rgb=False, want_parts=False, want_depth=False)).alpha[0].numpy() > 0.5
+    cfg = CoarseConfig()
+    w = replace(cfg.weights, rgb=0.0)
+    _, _, wins = make_views(cam, mask, None, cfg.refine_size, cfg.full_size)
+    obs, K, _ = make_observation(cam, mask, None, wins[-1], cfg.joint_size, torch_t(Tg).dtype)
+    start = qg.copy()
+    start[2] = qg[1]                                    # jaw_2 closed onto jaw_1: 42 deg off
+    c0 = float(score(r, obs, K, torch_t(Tg)[None], torch_t(start)[None], w)[0])
+    q = _joint_scan(r, model, K, obs, Tg, start, c0, cfg, w)
+    assert q is not None and model.spec.limits.contains(q)
+    assert np.degrees(np.abs(q - qg)).max() <= cfg.scan_step_deg / 2 + 1e-6
+    ct = float(score(r, obs, K, torch_t(Tg)[None], torch_t(qg)[None], w)[0])
+    q2 = _joint_scan(r, model, K, obs, Tg, qg, ct, cfg, w)     # from the truth: at most a step's rounding
+    assert q2 is None or np.degrees(np.abs(q2 - qg)).max() <= cfg.scan_step_deg
+    assert _joint_scan(r, model, K, obs, Tg, start, c0, replace(cfg, scan_rounds=0), w) is None
+
+
+def torch_t(x):
+    import torch
+
+    return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
+
 def test_pitch_swaps_keep_the_distal_links_in_place(setup):
     from surgipose.coarse import pitch_swaps
 

@@ -72,6 +72,9 @@ class CoarseConfig:
     grid_pitch_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_yaw_deg: tuple = (-70.0, -45.0, -20.0, 0.0, 20.0, 45.0, 70.0)
     grid_jaw_deg: tuple = (0.0, 20.0, 40.0, 60.0, 80.0)
+    scan_step_deg: float = 5.0         # then each joint alone (jaw_1, jaw_2, wrist pitch) scanned over its range in these
+    scan_rounds: int = 2               # steps, this many rounds, from the grid's best (a jaw the grid missed by half a
+                                       # step overlaps the mask too little to score better than the others; 0: off)
     swap_deg: tuple = (-40.0, -25.0, -12.0, 12.0, 25.0, 40.0)   # pitch_swaps tried by joint_recheck
     paper_iters: int = 30
     weights: LossWeights = field(default_factory=LossWeights)
@@ -497,9 +500,44 @@ def _joint_grid(pitch_deg: tuple, yaw_deg: tuple, jaw_deg: tuple, limits) -> np.
 
 
 def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):
-    """The best ``joint_keep`` (T, q) of the joint grid at a fixed shaft pose."""
+    """The best ``joint_keep`` (T, q) of the joint grid at a fixed shaft pose, and the joint scan
+    (:func:`_joint_scan`) from the grid's best."""
     grid, sc = _joint_grid_scores(renderer, model, K, obs, T, q, cfg, weights)
-    return [(T, grid[i]) for i in torch.argsort(sc)[: cfg.joint_keep].tolist()]
+    order = torch.argsort(sc).tolist()
+    out = [(T, grid[i]) for i in order[: cfg.joint_keep]]
+    if cfg.scan_rounds > 0:
+        qs = _joint_scan(renderer, model, K, obs, T, grid[order[0]], float(sc[order[0]]), cfg, weights)
+        if qs is not None:
+            out.append((T, qs))
+    return out
+
+
+def _joint_scan(renderer, model, K, obs, T, q, cost: float, cfg: CoarseConfig, weights: LossWeights):
+    """Coordinate scans at a fixed shaft pose from the joints ``q`` (scoring ``cost``): jaw_1, jaw_2
+    and the wrist pitch in turn, each over its range in ``cfg.scan_step_deg`` steps with the others
+    held (within the coupled limits), for ``cfg.scan_rounds`` rounds -> the best joints when they
+    score better than ``q``, else None.  The two jaws are nearly separate in the silhouette, so one
+    jaw the grid missed is found with the other held, where the grid's coupled (yaw, jaw) steps left
+    it between points."""
+    lim = model.spec.limits
+    vals = np.radians(np.arange(-90.0, 90.0 + 1e-9, cfg.scan_step_deg))
+    best, found = np.asarray(q, float), None
+    for _ in range(cfg.scan_rounds):
+        moved = False
+        for j in (1, 2, 0):
+            cand = np.repeat(best[None], len(vals), 0)
+            cand[:, j] = vals
+            cand = cand[lim.contains(cand)]
+            if len(cand) == 0:
+                continue
+            sc = score(renderer, obs, K, torch.tensor(np.broadcast_to(T, (len(cand), 4, 4)), dtype=torch.float32),
+                       torch.tensor(cand, dtype=torch.float32), weights)
+            i = int(torch.argmin(sc))
+            if float(sc[i]) < cost:
+                best, cost, found, moved = cand[i], float(sc[i]), cand[i], True
+        if not moved:
+            break
+    return found
 
 
 def _distinct(T1, q1, T2, q2, mm: float = 2.0, deg: float = 5.0) -> bool:

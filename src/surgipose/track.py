@@ -222,6 +222,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                         if recent and prev_ok is not None else cfg)
                 waiting = idx - last_init <= cfg.rot_prior_after       # the priors wait after a fresh start
                 cfg_f = cfg if waiting else held
+                before = prev if consecutive else None       # the state this frame follows (for a re-acquisition)
                 status, T, q, loss, iou, nit, ran, search_new = _one(
                     renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg_f, allow, stage, jc, fine,
                     mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect,
@@ -289,7 +290,10 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                         back = None              # lost, or re-initialised again: it starts over
                 if status == "reinitialised" and cfg.backfill > 0 and cfg.method == "lm" and T is not None:
                     back = [(len(pending), idx, m)]
-                if status == "reinitialised" and cfg.twin_frames > 0 and T is not None:
+                reacquired = before is not None and T is not None and not _jumps(model, before, (T, q), cfg)
+                if status == "reinitialised" and cfg.twin_frames > 0 and T is not None and not reacquired:
+                    # (a re-initialisation that lands beside the frame before's state re-acquires that track:
+                    # it picked its roll twin by that continuity, which the tracked costs would only re-toss)
                     twin = _start_twin(renderer, model, camera, m, T, q, cfg, fine, mode, views=fv)
                     if twin is not None:
                         first = twin.pop("first")
@@ -460,7 +464,11 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             if b is not None:
                 T, q, loss, iou = b[:4]
             if prev is not None:     # continuity breaks the near tie of the 180-degree roll twin
-                tw = finish(*roll_twin(T, q), 0)
+                # (refined as far as the coarse answer was, so that its cost is comparable)
+                n = cfg.twin_polish_iters
+                deep = replace(cfg, exact_lm=replace(cfg.exact_lm, max_iters=max(cfg.exact_lm.max_iters, n)),
+                               fine_lm=replace(cfg.fine_lm, max_iters=max(cfg.fine_lm.max_iters, n)))
+                tw = _finish(fine, model, views, *roll_twin(T, q), 0, deep, mode)
                 if (tw is not None and tw[2] <= cfg.twin_tie * loss and tw[3] >= cfg.min_iou
                         and rotation_angle(tw[0][:3, :3], prev[0][:3, :3]) < rotation_angle(T[:3, :3], prev[0][:3, :3])):
                     T, q, loss, iou = tw[:4]
