@@ -58,6 +58,7 @@ class CoarseConfig:
     joint_search_k: int = 2            # best refined candidates whose wrist / jaws are searched again
     joint_keep: int = 6                # joint configurations per candidate refined after that search (the 25-degree
                                        # grid's point nearest an open jaw can rank 7th-11th of 197 even at the true shaft pose)
+    fine_joint_keep: int = 3           # ... and after the exact renderer's search at the winner (15 LM iterations each)
     good_cost: float = 0.003           # a refined candidate this good ends the search early
     retry_cost: float = 0.006          # a winner costing more than this is searched again with the mask's shaft line
     retry_turns_deg: tuple = (30.0, -30.0, 90.0)   # turned by these angles (in order, until one
@@ -404,7 +405,7 @@ def _coarse_once(renderer, model, camera, mask, image, cfg: CoarseConfig, fine, 
             best = b
         if cfg.mode != "paper":      # the wrist / jaw grid again, scored by the exact model
             T, q = best[:2]
-            cand = _joint_search(fine, model, K_j, obs_j, T, q, cfg, sw) + [roll_twin(T, q)]
+            cand = _joint_search(fine, model, K_j, obs_j, T, q, cfg, sw, cfg.fine_joint_keep) + [roll_twin(T, q)]
             b = _polish(fine, model, Ks, views, cand, LMConfig(max_iters=cfg.fine_lm_iters))
             if b is not None and b[2] < best[2]:
                 best = b
@@ -499,12 +500,12 @@ def _joint_grid(pitch_deg: tuple, yaw_deg: tuple, jaw_deg: tuple, limits) -> np.
     return g
 
 
-def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights):
-    """The best ``joint_keep`` (T, q) of the joint grid at a fixed shaft pose, and the joint scan
-    (:func:`_joint_scan`) from the grid's best."""
+def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: LossWeights, keep: int | None = None):
+    """The best ``keep`` (default ``cfg.joint_keep``) (T, q) of the joint grid at a fixed shaft pose,
+    and the joint scan (:func:`_joint_scan`) from the grid's best."""
     grid, sc = _joint_grid_scores(renderer, model, K, obs, T, q, cfg, weights)
     order = torch.argsort(sc).tolist()
-    out = [(T, grid[i]) for i in order[: cfg.joint_keep]]
+    out = [(T, grid[i]) for i in order[: cfg.joint_keep if keep is None else keep]]
     if cfg.scan_rounds > 0:
         qs = _joint_scan(renderer, model, K, obs, T, grid[order[0]], float(sc[order[0]]), cfg, weights)
         if qs is not None:
