@@ -705,6 +705,43 @@ def test_twin_replaces_the_track_only_if_it_still_fits_better_once_both_converge
         assert (min(roll(est, i) for i in range(8)) > 150.0) if flipped else (max(roll(est, i) for i in range(8)) < 10.0)
 
 
+def test_a_reinitialisation_beside_the_track_reacquires_it_without_following_its_twin(tmp_path, builtin_tool, video,
+                                                                                     monkeypatch):
+    """A re-initialisation (forced at frame 4) that lands beside the frame before's state re-acquires
+    that track: its roll twin is not followed (that continuity already chose between them); one that
+    jumps (here to the roll twin of the frame before) is a fresh start whose twin is followed."""
+    import surgipose.track as trk
+    from surgipose.joints import roll_twin
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt = read_csv(paths["gt"])
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    ms = MaskSource(paths["masks"])
+    one, start_twin = trk._one, trk._start_twin
+    for state, followed in (((gt.T_camera_shaft[4], gt.q[4]), False), (roll_twin(gt.T_camera_shaft[4], gt.q[4]), True)):
+        calls = []
+        monkeypatch.setattr(trk, "_start_twin", lambda *a, **k: calls.append(1) or start_twin(*a, **k))
+
+        cur = [None]
+
+        def forced(*a, **k):                               # frame 4's own fit (not the twin's): re-initialised
+            if cur[0] == 4 and not k.get("no_coarse"):
+                return ("reinitialised", *state, 1e-4, 0.99, 6, True, None)
+            return one(*a, **k)
+
+        monkeypatch.setattr(trk, "_one", forced)
+        trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 6),
+                         lambda i: (cur.__setitem__(0, i), ms[i])[1], tmp_path / f"k{followed}.csv",
+                         trk.TrackConfig(twin_frames=3), initial=(gt.T_camera_shaft[0], gt.q[0]))
+        assert read_csv(tmp_path / f"k{followed}.csv").extras["status"][4] == "reinitialised"
+        assert len(calls) == (1 if followed else 0)
+
+
 def test_twin_veto_sums_the_converged_costs_over_the_windows_check_frames(monkeypatch):
     """The veto compares the two tracks refined to convergence on the first, middle and last frame of
     the twin's window, in sum: a last frame whose model error favours the twin (as dvrk replay's
