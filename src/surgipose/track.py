@@ -290,8 +290,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                         back = None              # lost, or re-initialised again: it starts over
                 if status == "reinitialised" and cfg.backfill > 0 and cfg.method == "lm" and T is not None:
                     back = [(len(pending), idx, m)]
-                reacquired = before is not None and T is not None and not _jumps(model, before, (T, q), cfg)
-                if status == "reinitialised" and cfg.twin_frames > 0 and T is not None and not reacquired:
+                if (status == "reinitialised" and cfg.twin_frames > 0 and T is not None
+                        and (before is None or _jumps(model, before, (T, q), cfg))):
                     # (a re-initialisation that lands beside the frame before's state re-acquires that track:
                     # it picked its roll twin by that continuity, which the tracked costs would only re-toss)
                     twin = _start_twin(renderer, model, camera, m, T, q, cfg, fine, mode, views=fv)

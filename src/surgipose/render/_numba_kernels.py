@@ -110,6 +110,12 @@ def _row_scratch(P):
 
 
 @nb.njit(cache=True, inline="always")
+def _span_scratch(P):
+    """One state's scratch for its rows' spans (the per-state kernels): active list, span lo, span hi."""
+    return np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
+
+
+@nb.njit(cache=True, inline="always")
 def _span_lin(c1, c0, a, b, lo, hi):
     """Intersect [lo, hi] with {x : a <= c1 x + c0 <= b}."""
     if abs(c1) < 1e-12:
@@ -327,9 +333,7 @@ def _forward_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, alpha_o):
     nB, P = A.shape[0], A.shape[1]
     for bi in nb.prange(nB):
         f = F[bi]
-        act = np.zeros(P, dtype=np.int64)
-        lo = np.zeros(P, dtype=np.int64)
-        hi = np.zeros(P, dtype=np.int64)
+        act, lo, hi = _span_scratch(P)
         C = _cone_consts(A, Bv, RA, RB, bi)
         for y in range(H):
             _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o[bi, y])
@@ -344,9 +348,7 @@ def _score_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, mask, valid, sums
     nB, P = A.shape[0], A.shape[1]
     for bi in nb.prange(nB):
         f = F[bi]
-        act = np.zeros(P, dtype=np.int64)
-        lo = np.zeros(P, dtype=np.int64)
-        hi = np.zeros(P, dtype=np.int64)
+        act, lo, hi = _span_scratch(P)
         row = np.zeros(W)
         C = _cone_consts(A, Bv, RA, RB, bi)
         si = su = sq = 0.0
