@@ -467,7 +467,7 @@ def test_fused_silhouette_scores_equal_the_loss_of_the_render(tool):
 
 def test_silhouette_batch_path_and_tail_cut(tool):
     """Silhouette-only renders of many states (the coarse scoring: a kernel parallel over the batch)
-    equal one state at a time; ``RenderSettings.tail`` drops only coverage below it, and is refused
+    equal one state at a time and the full render's silhouette; ``RenderSettings.tail`` drops only coverage below it, and is refused
     with colour outputs or a gradient."""
     from surgipose.render.base import RenderSettings
 
@@ -482,6 +482,9 @@ def test_silhouette_batch_path_and_tail_cut(tool):
             np.testing.assert_array_equal(batch[b].numpy(), one.numpy())
         if tail == 0.0:
             full = batch
+    # the silhouette-only kernels (primitive by primitive along a row) draw the coverage that the
+    # pixel-by-pixel pass with depth, parts and colour draws
+    np.testing.assert_allclose(full.numpy(), r.render(T, q, K, (40, 40), RenderSettings()).alpha.numpy(), rtol=0, atol=1e-12)
     d = (batch - full).abs()
     assert 0.0 < float(d.max()) <= P * 1e-3            # each primitive's dropped tail is below 1e-3
     assert float(((full > 0.5) != (batch > 0.5)).float().mean()) < 1e-3     # the same hard silhouettes

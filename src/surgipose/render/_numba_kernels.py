@@ -110,9 +110,9 @@ def _row_scratch(P):
 
 
 @nb.njit(cache=True, inline="always")
-def _span_scratch(P):
-    """One state's scratch for its rows' spans (the per-state kernels): active list, span lo, span hi."""
-    return np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
+def _span_scratch(P, W):
+    """One state's scratch for its rows (the per-state kernels): span lo, span hi (P,), rays (W, 3)."""
+    return np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64), np.empty((W, 3))
 
 
 @nb.njit(cache=True, inline="always")
@@ -228,21 +228,6 @@ def _eval_pixel_sil(C, act, na, dx, dy, dz, f, sigma, al, st):
 
 
 @nb.njit(cache=True, inline="always")
-def _alpha_pixel(C, act, na, dx, dy, dz, f, sigma, cut):
-    """Silhouette coverage only (the scoring path: no depth, occlusion or shading); a primitive whose
-    edge is more than ``cut`` sigma away is dropped.  ``C``: :func:`_cone_consts` of the state."""
-    prod = 1.0
-    for k in range(na):
-        i = act[k]
-        _, _, _, _, _, t, _, dist, r = _prim(dx, dy, dz, C, i)
-        if t > 1e-6:
-            e = (r - dist) * f / t
-            if e > -cut * sigma:
-                prod *= 1.0 - 1.0 / (1.0 + math.exp(-e / sigma))
-    return 1.0 - prod
-
-
-@nb.njit(cache=True, inline="always")
 def _visibility(al, z, act, na, zref, tau, E, clampd):
     """Occlusion weights: E[i] = exp(-max(z_i - zref, -3 tau) / tau) (clampd[i] = 1 where the clamp is
     active); returns the normaliser S = sum al_i E_i + 1e-3 (the background weight)."""
@@ -272,17 +257,28 @@ def _shade_sum(al, E, S, sh, color, act, na):
 
 
 @nb.njit(cache=True, inline="always")
-def _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, row_o):
-    """Silhouette coverage of row y of state bi into row_o (W,) (C: its :func:`_cone_consts`; lo, hi,
-    act: the row's scratch) -> the span (xmin, xmax) it may have written (pixels no primitive reaches
-    are left as they are)."""
+def _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, rays, row_o):
+    """Silhouette coverage only (the scoring path: no depth, occlusion or shading) of row y of state
+    bi into row_o (W,) (C: its :func:`_cone_consts`; lo, hi: the row's span scratch, rays (W, 3)) ->
+    the span (xmin, xmax) it wrote (pixels outside it are left as they are).  A primitive whose edge
+    is more than ``cut`` sigma away is dropped at that pixel.  Primitive by primitive over its own
+    span (no per-pixel search for the primitives that reach it), each pixel's product of (1 - coverage)
+    taken in primitive order: the same numbers as a pixel-by-pixel pass."""
     xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
     for x in range(xmin, xmax + 1):
-        na = _active(lo, hi, x, act)
-        if na == 0:
-            continue
-        dx, dy, dz = _ray(Kinv, bi, x, y)
-        row_o[x] = _alpha_pixel(C, act, na, dx, dy, dz, f, sigma, cut)
+        rays[x, 0], rays[x, 1], rays[x, 2] = _ray(Kinv, bi, x, y)
+        row_o[x] = 1.0
+    ncut = -cut * sigma
+    for i in range(lo.shape[0]):
+        x0, x1 = max(lo[i], xmin), min(hi[i], xmax)
+        for x in range(x0, x1 + 1):
+            _, _, _, _, _, t, _, dist, r = _prim(rays[x, 0], rays[x, 1], rays[x, 2], C, i)
+            if t > 1e-6:
+                e = (r - dist) * f / t
+                if e > ncut:
+                    row_o[x] *= 1.0 - 1.0 / (1.0 + math.exp(-e / sigma))
+    for x in range(xmin, xmax + 1):
+        row_o[x] = 1.0 - row_o[x]
     return xmin, xmax
 
 
@@ -297,7 +293,7 @@ def _forward(A, Bv, RA, RB, Kinv, F, color, part, fp, H, W, sigma, tau, alpha_o,
         al, z, sh, E, clampd, act, st, lo, hi = _row_scratch(P)
         C = _cone_consts(A, Bv, RA, RB, bi)
         if not (want_parts or want_rgb or want_depth):
-            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o[bi, y])
+            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, np.empty((W, 3)), alpha_o[bi, y])
             continue
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
         for x in range(xmin, xmax + 1):
@@ -333,10 +329,10 @@ def _forward_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, alpha_o):
     nB, P = A.shape[0], A.shape[1]
     for bi in nb.prange(nB):
         f = F[bi]
-        act, lo, hi = _span_scratch(P)
+        lo, hi, rays = _span_scratch(P, W)
         C = _cone_consts(A, Bv, RA, RB, bi)
         for y in range(H):
-            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, alpha_o[bi, y])
+            _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, rays, alpha_o[bi, y])
 
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
@@ -348,12 +344,12 @@ def _score_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, mask, valid, sums
     nB, P = A.shape[0], A.shape[1]
     for bi in nb.prange(nB):
         f = F[bi]
-        act, lo, hi = _span_scratch(P)
-        row = np.zeros(W)
+        lo, hi, rays = _span_scratch(P, W)
+        row = np.empty(W)
         C = _cone_consts(A, Bv, RA, RB, bi)
         si = su = sq = 0.0
         for y in range(H):
-            xmin, xmax = _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, act, row)
+            xmin, xmax = _alpha_row(C, Kinv, fp, bi, y, W, f, sigma, cut, lo, hi, rays, row)
             for x in range(xmin, xmax + 1):
                 a = row[x]
                 if a != 0.0:
@@ -362,7 +358,6 @@ def _score_alpha(A, Bv, RA, RB, Kinv, F, fp, H, W, sigma, cut, mask, valid, sums
                     si += am * v
                     su += (a - am) * v
                     sq += (a * a - 2.0 * am) * v
-                    row[x] = 0.0
         sums_o[bi, 0], sums_o[bi, 1], sums_o[bi, 2] = si, su, sq
 
 
