@@ -10,12 +10,13 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from surgipose.camera import Camera
-from surgipose.evaluate import evaluate
+from surgipose.evaluate import WITHIN_DEG, WITHIN_MM, evaluate, per_frame_errors
 from surgipose.masks import MaskSource
 from surgipose.render.fit import get_primitives
 from surgipose.render.primitives import PrimitiveRenderer
@@ -67,6 +68,7 @@ def main():
     print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), seed {a.seed}, init={a.init}, per-frame method={a.method}, "
           f"fine={a.fine}")
     print(" ".join(f"{h:>12}" for h in hdr))
+    pooled = {}          # masks -> per-frame (failing, roll twin, yaw_sd, jaw_sd) of the raw tables
     with tempfile.TemporaryDirectory() as tmp:
         for traj in a.trajectories.split(","):
             rep = None
@@ -111,12 +113,53 @@ def main():
                             if made is not None else None)
                     runs.append((f"{mk}+{tag}{a.smooth}",
                                  smooth_table(est, model, SmoothConfig(a.smooth, method=a.smooth_method), info)))
+                pooled.setdefault(mk, []).extend(_sd_frames(est, gt, model))
                 for label, tab in runs:
                     r = evaluate(tab, gt, model=model)
                     row = [traj, label, r["ade_mm"], r["fde_mm"], r["error_z_mean_mm"], r["wrist_pitch_mae_deg"],
                            r["wrist_yaw_mae_deg"], r["jaw_mae_deg"], r["within_5mm_5deg_fraction"],
                            r["twin_5mm_5deg_fraction"], sc["reinitialised"], sc["lost"], len(frames) / dt, 1e3 / ms_frame]
                     print(" ".join(f"{v:>12.2f}" if isinstance(v, float) else f"{v!s:>12}" for v in row), flush=True)
+    for mk, fr in pooled.items():
+        _print_sd(mk, np.array(fr, dtype=float).reshape(-1, 4))
+
+
+def _sd_frames(est, gt, model) -> list:
+    """(failing, roll twin, yaw_sd deg, jaw_sd deg) of each valid frame of a raw table."""
+    if "yaw_sd" not in est.extras:
+        return []
+    pf = per_frame_errors(est, gt, model=model)
+    row = {int(f): k for k, f in enumerate(est.frame)}
+    out = []
+    for k, f in enumerate(pf["frame"]):
+        if not pf["valid"][k]:
+            continue
+        fail = not (pf["pos_err_mm"][k] <= WITHIN_MM and pf["rot_err_deg"][k] <= WITHIN_DEG)
+        twin = fail and pf["twin_pos_err_mm"][k] <= WITHIN_MM and pf["twin_rot_err_deg"][k] <= WITHIN_DEG
+        j = row[int(f)]
+        out.append((fail, twin, np.degrees(float(est.extras["yaw_sd"][j])), np.degrees(float(est.extras["jaw_sd"][j]))))
+    return out
+
+
+def _auc(a, b) -> float:
+    """P(a sample of ``a`` > one of ``b``) + half the ties (the rank statistic's AUC)."""
+    b = np.sort(b)
+    return float(np.mean(np.searchsorted(b, a, "left") + 0.5 * (np.searchsorted(b, a, "right")
+                                                                 - np.searchsorted(b, a, "left"))) / len(b))
+
+
+def _print_sd(mk, fr):
+    """How well the tables' yaw_sd / jaw_sd columns single out the failing frames (the roll twin's
+    left out: a second basin that no local measure sees), pooled over the rows of one mask kind."""
+    fail, twin = fr[:, 0] > 0, fr[:, 1] > 0
+    keep = ~twin
+    f, p = fail & keep, ~fail
+    line = f"{mk}: {len(fr)} fitted frames, {int(f.sum())} failing (+{int(twin.sum())} roll twin, left out)"
+    if f.any() and p.any():
+        for c, name in ((2, "yaw_sd"), (3, "jaw_sd")):
+            line += (f"; {name} median {np.median(fr[p, c]):.2f} deg within, {np.median(fr[f, c]):.2f} deg failing, "
+                     f"AUC {_auc(fr[f, c], fr[p, c]):.2f}")
+    print(line)
 
 
 if __name__ == "__main__":

@@ -280,3 +280,46 @@ def test_frame_information_is_the_fits_gauss_newton_matrix(builtin_tool, kind):
     _, c_moved = frame_information(r, moved, cam, masks.get)
     assert c_moved[0] > c[0]
     assert 0.3 < (c_moved[0] - c[0]) / (d @ H[0] @ d) < 3.0
+
+
+def test_information_sd_is_the_spread_of_the_states_that_covariance_draws(builtin_tool):
+    """The standard deviations of ``information_sd`` equal the spread of states drawn from the
+    covariance cost x H^-1 of the increments [omega, dt, dq] (R = Exp(omega) R, t = t + dt, q = q + dq):
+    the dVRK joints' and the tool tip's in the camera frame (which catches a wrong order, sign or
+    lever arm in the tip's Jacobian); a joint the information does not hold gets a very large sd, a
+    fit without a cost none."""
+    from surgipose.geometry import rotvec_to_matrix
+    from surgipose.joints import q_model_to_dvrk
+    from surgipose.smooth import SD_COLS, information_sd
+
+    rng = np.random.default_rng(4)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.4, -0.9, 0.3]).as_matrix()
+    T[:3, 3] = [0.01, -0.02, 0.09]
+    q = q_dvrk_to_model(np.radians([20.0, -15.0, 30.0]))
+    L = rng.normal(size=(9, 9))
+    H = L @ L.T + 0.5 * np.eye(9)
+    for k, f in ((slice(3, 6), 100.0), (slice(6, 9), 3.0)):   # stiffer translation and joints: the rotation's
+        H[k] *= f                 # lever arm to the tip (~1 cm from the shaft frame's origin) matters as much
+        H[:, k] *= f              # as they do, and all are correlated
+    cost = 2e-7
+    sd = information_sd(builtin_tool, T, q, H, cost)
+    assert sd.shape == (len(SD_COLS),) and np.all(sd > 0)
+    x = rng.multivariate_normal(np.zeros(9), cost * np.linalg.inv(H), size=4000)
+    tips, joints = [], []
+    for dx in x:
+        Tn = T.copy()
+        Tn[:3, :3] = rotvec_to_matrix(dx[:3]) @ T[:3, :3]
+        Tn[:3, 3] += dx[3:6]
+        tips.append((Tn @ builtin_tool.fk_numpy(q + dx[6:])["tooltip"])[:3, 3])
+        joints.append(q_model_to_dvrk(q + dx[6:]))
+    tips, joints = np.array(tips), np.array(joints)
+    np.testing.assert_allclose(sd[:3], joints.std(0), rtol=0.05)
+    np.testing.assert_allclose(sd[3], np.sqrt(np.trace(np.cov(tips.T))), rtol=0.05)
+    Hs = H.copy()                 # jaw_1 and jaw_2 not held at all: the jaw opening and the yaw unknown
+    Hs[7:, :] = Hs[:, 7:] = 0.0
+    big = information_sd(builtin_tool, T, q, Hs, cost)
+    assert np.isfinite(big).all() and big[1] > 100 * sd[1] and big[2] > 100 * sd[2]
+    assert abs(big[0] / sd[0] - 1.0) < 0.5            # the pitch still held
+    assert np.isnan(information_sd(builtin_tool, T, q, H, np.nan)).all()
+    assert np.isnan(information_sd(builtin_tool, T, q, np.zeros((9, 9)), cost)).all()

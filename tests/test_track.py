@@ -59,6 +59,11 @@ def test_track_statuses_and_accuracy(tmp_path, builtin_tool, video):
     st = list(est.extras["status"])
     assert st[3] == "no_mask" and np.isnan(est.T_camera_tooltip[3]).all()      # reported, not faked
     assert all(s in ("tracked", "reinitialised") for i, s in enumerate(st) if i != 3)
+    # each fitted row's standard deviations (information_sd); none for the frame without a mask
+    sd = np.stack([np.asarray(est.extras[c], float) for c in ("pitch_sd", "yaw_sd", "jaw_sd", "tip_sd")], 1)
+    fit = np.delete(sd, 3, 0)
+    assert np.isnan(sd[3]).all() and np.isfinite(fit).all() and np.all(fit > 0)
+    assert np.all(fit[:, :3] < 1.0) and np.all(fit[:, 3] < 0.02)
     from surgipose.table import KinematicsTable
 
     gt8 = KinematicsTable(gt.frame[:8], gt.time_s[:8], gt.T_camera_shaft[:8], gt.q[:8], gt.T_camera_tooltip[:8],

@@ -270,6 +270,35 @@ def view_information(renderer, T_camera_shaft, q, Ks, obs, sigma_px: float = 0.3
     return H, c
 
 
+SD_COLS = ("pitch_sd", "yaw_sd", "jaw_sd", "tip_sd")
+
+
+def information_sd(model, T_camera_shaft, q, H, cost) -> np.ndarray:
+    """Standard deviations of one fit from its Gauss-Newton information ``H`` (9, 9) and ``cost``
+    (:func:`view_information`): the covariance ``cost x H^-1`` of the increments [omega, dt, dq]
+    (the residuals' mean square as their noise), mapped to the dVRK wrist pitch, yaw and jaw (rad)
+    and to the tool tip's position in the camera frame (its RMS over x, y, z, m) -> (4,) =
+    :data:`SD_COLS`.  A local measure: it grows where the silhouette stops telling a joint (a jaw
+    the view hides, an end-on shaft's depth) and with a noisier mask, but it does not see a second
+    basin that fits as well (the roll twin, a mirrored jaw pair).  A singular H (a joint that does
+    not change the silhouette at all) is regularised by 1e-9 of its mean diagonal: a very large sd."""
+    H = np.asarray(H, float)
+    if not (np.isfinite(cost) and np.isfinite(H).all()) or np.trace(H) <= 0:
+        return np.full(4, np.nan)
+    S = np.linalg.inv(H + 1e-9 * np.trace(H) / 9.0 * np.eye(9)) * max(float(cost), 0.0)
+    A = np.array([[1.0, 0.0, 0.0], [0.0, 0.5, 0.5], [0.0, 1.0, -1.0]])      # model joints -> dVRK (joints.py)
+    sd_q = np.sqrt(np.maximum(np.diag(A @ S[6:, 6:] @ A.T), 0.0))
+    T = np.asarray(T_camera_shaft, float)
+    q = np.asarray(q, float)
+    tip = lambda qq: model.fk_numpy(qq)["tooltip"][:3, 3]
+    p0, h = tip(q), 1e-6
+    Jq = np.stack([(tip(q + h * e) - p0) / h for e in np.eye(3)], 1)
+    rp = T[:3, :3] @ p0                   # d tip = omega x (R p) + dt + R (dp / dq) dq
+    J = np.concatenate([-np.array([[0.0, -rp[2], rp[1]], [rp[2], 0.0, -rp[0]], [-rp[1], rp[0], 0.0]]), np.eye(3),
+                        T[:3, :3] @ Jq], 1)
+    return np.append(sd_q, math.sqrt(max(float(np.trace(J @ S @ J.T)), 0.0)))
+
+
 def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost):
     """Information-weighted constant-velocity smoothing (module docstring) of the valid rows with
     information, into ``T`` and ``q``."""

@@ -23,12 +23,15 @@ from .joints import q_model_to_dvrk, roll_twin
 from .masks import fill_small_holes
 from .objective import hard_iou
 from .refine import LMConfig, RefineConfig, RefineError, refine, refine_lm
-from .smooth import view_information
+from .smooth import SD_COLS, information_sd, view_information
 from .table import STATUSES, KinematicsTable, TableWriter, read_csv, truncate_incomplete
 
 
 @dataclass
 class TrackConfig:
+    report_sd: bool = True             # each row's standard deviations (smooth.information_sd: wrist pitch, yaw, jaw
+                                       # in rad, tool tip in m) from its fit's Gauss-Newton information, in the
+                                       # table's columns pitch_sd ... tip_sd: where the silhouette stops telling a joint
     crop_size: int = 128               # distal crop (wrist, jaws)
     full_size: int = 64                # whole-mask crop (shaft axis)
     min_iou: float = 0.8               # hard IoU in the distal crop; below: re-initialise (coarse)
@@ -113,7 +116,7 @@ class TrackConfig:
                                  or any(c.uses_rgb for c in (self.lm, self.fine_lm, self.exact_lm)))
 
 
-QUALITY_COLS = ["status", "loss", "iou", "iterations", "ms"]
+QUALITY_COLS = ["status", "loss", "iou", "iterations", "ms", *SD_COLS]
 
 
 def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: TrackConfig | None = None,
@@ -153,7 +156,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     stats = {s: 0 for s in STATUSES}
     times, iters = [], []
     stage = {k: 0.0 for k in ("decode", "mask", "crop", "optimise", "joint_check", "coarse", "write")}
-    if information is not None:
+    if information is not None or cfg.report_sd:
         stage["information"] = 0.0
     final = fine if mode is not None else renderer      # the renderer of every frame's last fit
     vel = None
@@ -171,21 +174,24 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     it = iter(frames)
 
     def flush():
-        """Write the held rows (and make their information)."""
+        """Write the held rows, with their information's standard deviations (and keep the information)."""
         nonlocal pending
+        if information is not None or cfg.report_sd:
+            ti = time.perf_counter()
+            for r in pending:
+                if r.get("_state") is not None and r["_views"] is not None:
+                    Hc = view_information(final, *r["_state"], *r["_views"][:2], cfg.exact_lm.render.sigma_px,
+                                          cfg.exact_lm.render.depth_tau)
+                    if information is not None:
+                        information[r["frame"]] = Hc
+                    if cfg.report_sd:
+                        r.update(zip(SD_COLS, information_sd(model, *r["_state"], *Hc)))
+            stage["information"] += time.perf_counter() - ti
         tw = time.perf_counter()
         for r in pending:
             writer.write_row(r)
-        pending, written = [], pending
+        pending = []
         stage["write"] += time.perf_counter() - tw
-        if information is not None:
-            ti = time.perf_counter()
-            for r in written:
-                if r.get("_state") is not None and r["_views"] is not None:
-                    information[r["frame"]] = view_information(final, *r["_state"], *r["_views"][:2],
-                                                               cfg.exact_lm.render.sigma_px,
-                                                               cfg.exact_lm.render.depth_tau)
-            stage["information"] += time.perf_counter() - ti
 
     try:
         while True:
