@@ -20,6 +20,7 @@ from ..tool.model import ToolModel
 AMBIENT = 0.35
 N_PARTS = 4
 CUT = 16.0      # a primitive whose edge is more than CUT sigma away (coverage < 1.1e-7) is skipped
+DAL_MIN = 1e-10  # the silhouette Gauss-Newton pass skips a primitive whose d alpha / d e at a pixel is below this
 
 
 @nb.njit(cache=True, inline="always")
@@ -572,6 +573,7 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
             for o in range(nres):
                 for c in range(9):
                     Jr[o, c] = 0.0
+            nj = 0                                      # primitives that add to this pixel's derivative
             for k in range(na):
                 i = act[k]
                 pe = 1.0
@@ -580,6 +582,9 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
                     if j != i:
                         pe *= 1.0 - al[j]
                 dal = al[i] * (1.0 - al[i]) / sigma            # d al_i / d e_i
+                if not use_rgb and pe * dal < DAL_MIN:
+                    continue                  # deep inside or outside its edge (or covered): a derivative below
+                nj += 1                       # DAL_MIN of an edge pixel's 1 / (4 sigma), its J^T J term below its square
                 # d output / d (e_i, z_i, shade_i)
                 coef[0, 0] = w_sil * v * pe * dal
                 coef[0, 1] = 0.0
@@ -615,6 +620,8 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
                 else:
                     for c in range(9):
                         Jr[0, c] += coef[0, 0] * G[0, c]
+            if nj == 0:
+                continue
             for o in range(nres):
                 for c in range(9):
                     jtr[c] += Jr[o, c] * res[o]
