@@ -3,6 +3,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from surgipose.camera import Camera
 
@@ -464,6 +465,14 @@ def test_frames_without_rgb_when_nothing_reads_colour(video):
     bare = list(iter_frames(paths["video"], rgb=False))
     assert [(i, t) for i, _, t in bare] == [(i, t) for i, _, t in full] and all(f is None for _, f, _ in bare)
     assert full[0][1].shape == (cam.height, cam.width, 3)
+    from surgipose.videoread import LazyImage, image_of
+
+    lazy = list(iter_frames(paths["video"], rgb="lazy"))          # converted only on call (the twin's colour check)
+    assert all(isinstance(f, LazyImage) for _, f, _ in lazy) and [(i, t) for i, _, t in lazy] == [(i, t) for i, _, t in full]
+    for k in (0, len(full) - 1):
+        np.testing.assert_array_equal(image_of(lazy[k][1]), full[k][1])
+        assert image_of(lazy[k][1]) is image_of(lazy[k][1])        # made once
+    assert image_of(None) is None and image_of(full[0][1]) is full[0][1]
     cfg = TrackConfig()
     assert not cfg.needs_rgb          # the default fits silhouettes (track's CLI then skips the conversion)
     assert TrackConfig(method="adam").needs_rgb and TrackConfig(coarse=replace(cfg.coarse, mode="paper")).needs_rgb
@@ -755,11 +764,12 @@ def test_twin_veto_sums_the_converged_costs_over_the_windows_check_frames(monkey
     import surgipose.track as trk
 
     class R:
-        def __init__(self, c):
+        def __init__(self, c, T):
             self.loss, self.ok = [c], [True]
+            self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
 
     cost = {}                                   # (frame, track) -> converged cost
-    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: R(cost[(Ks, float(T[0, 0]))]))
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: R(cost[(Ks, float(T[0, 0]))], T))
     main, twin = np.eye(4), 2 * np.eye(4)       # told apart by T[0, 0]
     st = lambda T: (T, np.zeros(3))
     pending = [{"_state": st(main), "_views": (f, None)} for f in range(5)]
@@ -767,28 +777,85 @@ def test_twin_veto_sums_the_converged_costs_over_the_windows_check_frames(monkey
     rows = [(k, ("tracked", twin, np.zeros(3))) for k in range(5)]
     for f, (a, b) in {0: (1.0, 2.0), 2: (1.0, 1.5), 4: (1.0, 0.8), 3: (9.0, 0.0)}.items():
         cost[(f, 1.0)], cost[(f, 2.0)] = a, b
-    cfg = trk.TrackConfig()
+    cfg = trk.TrackConfig(twin_check_frames=3)
     checks = trk._twin_checks(pending, rows, None, (4, None), st(main), st(twin), cfg)
     assert [c[1][0] for c in checks] == [0, 2, 4]
     stage = {"optimise": 0.0}
-    assert trk._twin_vetoed(None, None, None, None, checks, cfg, stage)          # 3.0 vs 4.3: the track stays
+    replaces = lambda ch, c=cfg, better=True: trk._twin_replaces(None, None, None, None, ch, c, stage, better)
+    assert not replaces(checks)                                                  # 3.0 vs 4.3: the track stays
     one = trk.TrackConfig(twin_check_frames=1)
     last = trk._twin_checks(pending, rows, None, (4, None), st(main), st(twin), one)
-    assert [c[1][0] for c in last] == [4] and not trk._twin_vetoed(None, None, None, None, last, one, stage)
+    assert [c[1][0] for c in last] == [4] and replaces(last, one)
+    assert not replaces(last, one, False)        # converged better, but the tracked costs were not: it stays
     cost[(0, 2.0)] = 0.5                                                         # now the twin fits better in sum
-    assert not trk._twin_vetoed(None, None, None, None, checks, cfg, stage)
-    assert not trk._twin_vetoed(None, None, None, None, checks, trk.TrackConfig(twin_polish_iters=0), stage)
+    assert replaces(checks)
+    assert replaces(checks, trk.TrackConfig(twin_polish_iters=0))
+    assert not replaces(checks, trk.TrackConfig(twin_polish_iters=0), False)
+    assert [c[1][0] for c in trk._twin_checks(pending, rows, None, (4, None), st(main), st(twin), trk.TrackConfig())] \
+        == [0, 1, 2, 4]                         # the default 5 check frames (row 3 has no crops)
 
 
-def test_suspect_threshold_follows_what_the_video_costs():
-    """A fit is suspect above 2x what this video's tracked frames cost (floored), so that on clean
-    masks (costs ~1e-5) a drift into a wrong basin is caught long before the cost a noisy mask has;
-    the absolute max_cost applies only before any frame has tracked."""
-    from surgipose.track import TrackConfig, _suspect
+def test_twin_decided_by_silhouette_and_colour_together_where_the_frames_colour_is_known(monkeypatch):
+    """With every check frame's colour, the sum over the frames of log(twin / track) of the converged
+    silhouette costs and of the colour errors decides, either way and whatever the tracked costs said:
+    a colour that clearly prefers one outweighs a near tie of the silhouettes, and an exact mask's clear
+    silhouette outweighs a weak colour; without colour (or with twin_rgb off) the silhouette rule stands."""
+    import surgipose.track as trk
 
-    cfg = TrackConfig()
-    assert _suspect(cfg, None) == cfg.max_cost
-    clean = max(2e-5, cfg.recent_floor)                 # as the tracker floors the recent median
-    assert _suspect(cfg, clean) == pytest.approx(cfg.suspect_factor * cfg.recent_floor)
-    assert _suspect(cfg, clean) < cfg.max_cost / 2
-    assert _suspect(cfg, 2.5e-3) == pytest.approx(5e-3)  # noisy masks: their own, higher level
+    class R:
+        def __init__(self, c, T):
+            self.loss, self.ok = [c], [True]
+            self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
+
+    sil = {1.0: 1.0, 2.0: 1.02}                  # converged costs per track (told apart by T[0, 0]): a near tie
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: R(sil[float(T[0, 0])], T))
+    col = {}
+    monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: col[float(T[0, 0])])
+    main, twin = (np.eye(4), np.zeros(3)), (2 * np.eye(4), np.zeros(3))
+    img, m = np.zeros((4, 4, 3)), np.ones((4, 4), bool)
+    checks = [(m, (0, None), main, twin, img), (m, (1, None), main, twin, img)]
+    stage = {"optimise": 0.0}
+    cfg = trk.TrackConfig()
+    decide = lambda ch, c=cfg, better=False: trk._twin_replaces(None, None, None, None, ch, c, stage, better)
+    col.update({1.0: 1.1, 2.0: 1.0})             # the twin's colour fits 10 % better: it outweighs 2 %
+    assert decide(checks) and stage["n_twin_colour"] == 1
+    col.update({1.0: 1.0, 2.0: 1.1})             # the track's does
+    assert not decide(checks, better=True)
+    col.update({1.0: 1.01, 2.0: 1.0})            # a weak colour (1 %) against the silhouette (2 %): the track stays
+    assert not decide(checks)
+    col.update({1.0: 1.1, 2.0: 1.0})
+    no_colour = [c[:4] + (None,) for c in checks]
+    assert not decide(no_colour) and not decide(checks, trk.TrackConfig(twin_rgb=False))
+    sil[2.0] = 0.8                               # without colour: the tracked costs and the converged sums
+    assert decide(no_colour, better=True) and not decide(no_colour, better=False)
+    sil[2.0] = 1.0                               # one frame's colour far off (its fit went astray) against a
+    errs = iter([1.0, 1.06, 2.0, 1.0, 1.0, 1.06])   # 6 % lead on the two others: clipped, it does not outvote them
+    monkeypatch.setattr(trk, "twin_colour_error", lambda *a: next(errs))
+    assert not decide(checks + checks[:1])
+
+
+def test_twin_colour_error_fits_gain_and_offset_and_prefers_the_true_state(builtin_tool, video):
+    """The colour error of a state in the distal crop: the frame's brightness and contrast do not
+    matter (a gain and offset per channel are fitted: the error scales with the gain squared), and the
+    true state explains the frame better than one moved 1.5 mm across the shaft."""
+    from surgipose.masks import MaskSource
+    from surgipose.render.mesh import MeshRenderer
+    from surgipose.table import read_csv
+    from surgipose.track import twin_colour_error
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    fine = MeshRenderer(builtin_tool)
+    for i, rgb, _ in iter_frames(paths["video"], 0, 30):
+        if i not in (5, 25):
+            continue
+        img = rgb.astype(np.float32) / 255.0
+        T, q = gt.T_camera_shaft[i], gt.q[i]
+        e = twin_colour_error(fine, builtin_tool, cam, ms[i], img, T, q, 96)
+        assert 0.0 < e < np.inf
+        np.testing.assert_allclose(twin_colour_error(fine, builtin_tool, cam, ms[i], 0.5 * img + 0.2, T, q, 96), 0.25 * e,
+                                   rtol=1e-4)
+        Tr = T.copy()
+        Tr[:3, 3] += T[:3, :3] @ np.array([1.5e-3, 0.0, 0.0])        # 1.5 mm across the shaft: the render's
+        assert twin_colour_error(fine, builtin_tool, cam, ms[i], img, Tr, q, 96) > 1.1 * e   # shading misplaced (1.2-1.3 x)

@@ -25,6 +25,7 @@ from .objective import hard_iou
 from .refine import LMConfig, RefineConfig, RefineError, refine, refine_lm
 from .smooth import SD_COLS, information_sd, view_information
 from .table import STATUSES, KinematicsTable, TableWriter, read_csv, truncate_incomplete
+from .videoread import image_of
 
 
 @dataclass
@@ -60,8 +61,13 @@ class TrackConfig:
     twin_polish_iters: int = 15        # ... and only when, both refined to convergence (this many LM iterations)
                                        # on twin_check_frames of those frames, the twin still fits them better in
                                        # sum (0: no check) ...
-    twin_check_frames: int = 3         # ... the first, the last and evenly between (one frame's model error can
+    twin_check_frames: int = 5         # ... the first, the last and evenly between (one frame's model error can
                                        # favour the twin of an exact mask: dvrk replay frame 10, 8 % lower)
+    twin_rgb: bool = True              # ... and, where those frames' colour is known, the two decided by the silhouette
+                                       # and the colour together (twin_colour_error: the shading of the wrist's one-sided
+                                       # parts, which a noisy mask's silhouette cannot show; see _twin_replaces)
+    twin_rgb_size: int = 256           # ... the distal crop that compares the colour, px
+    twin_evidence_clip: float = 0.1    # ... each frame's log ratio (per cue) clipped to +- this
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
     rot_prior: float = 20.0            # the per-frame LMs hold the shaft rotation near its start, weighted by this x
@@ -206,7 +212,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             t0 = time.perf_counter()
             m = usable_mask(masks(idx), cfg)
             stage["mask"] += time.perf_counter() - t0
-            row = {"frame": idx, "time_s": t_s}
+            img = image_of(rgb) if cfg.needs_rgb else None      # the colour the fits use (else not converted)
+            # (not written) the frame's mask and colour, for the roll twin's colour check (TrackConfig.twin_rgb)
+            row = {"frame": idx, "time_s": t_s, "_mask": m, "_rgb": rgb}
             fv = None            # this frame's crops, made once (silhouette fits; the colour crop is per call)
             if m is not None and not cfg.needs_rgb:
                 tc = time.perf_counter()
@@ -230,7 +238,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 cfg_f = cfg if waiting else held
                 before = prev if consecutive else None       # the state this frame follows (for a re-acquisition)
                 status, T, q, loss, iou, nit, ran, search_new = _one(
-                    renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, cfg_f, allow, stage, jc, fine,
+                    renderer, model, camera, m, img, prev, vel, cfg_f, allow, stage, jc, fine,
                     mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect,
                     jump_guard=consecutive,
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
@@ -241,7 +249,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
                     # explains the frame better (the free fit wandered along a near tie)
-                    h = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, prev, vel, held, False, stage,
+                    h = _one(renderer, model, camera, m, img, prev, vel, held, False, stage,
                              False, fine, mode, search if consecutive else None, None, no_coarse=True, views=fv)
                     if h[0] == "tracked" and h[3] < loss:
                         status, T, q, loss, iou, nit, search_new = *h[:5], nit + h[5], h[7]
@@ -275,7 +283,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 if twin is not None and status == "tracked":
                     # the twin follows its own track through the same frame (no coarse fallback; also
                     # where the coarse estimator was tried and the track stood)
-                    tw = _one(renderer, model, camera, m, rgb if cfg.use_rgb else None, twin["prev"],
+                    tw = _one(renderer, model, camera, m, img, twin["prev"],
                               twin["vel"] if not twin["gap"] else None, cfg_f, False, stage, False, fine, mode,
                               twin["search"] if not twin["gap"] else None, None, no_coarse=True, views=fv)
                     twin["gap"] = False
@@ -318,11 +326,10 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             pending.append(row)
             if twin is not None and len(twin["rows"]) >= cfg.twin_frames:
                 usual = twin["usual"]
-                if (twin["cost"] < cfg.twin_gain * twin["main"]         # the twin explains these frames better
-                        and (usual is None                                    # and tracks well
-                             or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"]))
-                        and not _twin_vetoed(renderer, fine, model, camera, _twin_checks(pending, twin["rows"], m, fv, prev,
-                                                                                   twin["prev"], cfg), cfg, stage)):
+                well = usual is None or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"])   # tracks well
+                if well and _twin_replaces(renderer, fine, model, camera,
+                                           _twin_checks(pending, twin["rows"], m, fv, prev, twin["prev"], cfg, rgb),
+                                           cfg, stage, twin["cost"] < cfg.twin_gain * twin["main"]):
                     for k, tw in twin["rows"]:
                         _replace_row(model, pending[k], *tw[1:5])
                     prev, vel, search = twin["prev"], twin["vel"], twin["search"]
@@ -568,11 +575,12 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
             float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
 
 
-def _twin_checks(pending, rows, mask, views, main, twin, cfg: TrackConfig) -> list:
-    """The frames of a twin's window on which :func:`_twin_vetoed` compares the two, as (mask, views,
-    main state, twin state): this frame (``mask``, ``views``, the track's ``main`` and the ``twin``)
-    and, of the held-back rows ``rows`` ((row index in ``pending``, the twin's fit)), the first and
-    evenly between, up to ``cfg.twin_check_frames`` in all (only rows whose crops were kept)."""
+def _twin_checks(pending, rows, mask, views, main, twin, cfg: TrackConfig, rgb=None) -> list:
+    """The frames of a twin's window on which :func:`_twin_replaces` compares the two, as (mask, views,
+    main state, twin state, colour): this frame (``mask``, ``views``, the track's ``main``, the
+    ``twin`` and the frame's ``rgb``) and, of the held-back rows ``rows`` ((row index in ``pending``,
+    the twin's fit)), the first and evenly between, up to ``cfg.twin_check_frames`` in all (only rows
+    whose crops were kept)."""
     n = len(rows)
     picks = np.unique(np.round(np.linspace(n - 1, 0, max(cfg.twin_check_frames, 1))).astype(int)) if n else []
     out = []
@@ -581,35 +589,89 @@ def _twin_checks(pending, rows, mask, views, main, twin, cfg: TrackConfig) -> li
         r = pending[k]
         if p == n - 1 or r.get("_state") is None or r.get("_views") is None or tw[1] is None:
             continue
-        out.append((None, r["_views"], r["_state"], (tw[1], tw[2])))
-    return out + [(mask, views, main, twin)]
+        out.append((r.get("_mask"), r["_views"], r["_state"], (tw[1], tw[2]), r.get("_rgb")))
+    return out + [(mask, views, main, twin, rgb)]
 
 
-def _twin_vetoed(renderer, fine, model, camera, checks, cfg: TrackConfig, stage) -> bool:
-    """Whether the main track's states, refined to convergence on the frames ``checks`` ((mask, views
-    or None, main state, twin state) each, see :func:`_twin_checks`), fit them at least as well in sum
-    as the twin's refined the same way.  The tracked costs the twin is judged by come from a few LM
-    iterations per frame, so they also measure how far each track lags the motion: with exact masks
-    a lagging track in the right basin summed 30 % more than its twin (dvrk replay, whose true pose
-    fits 5-30 % better than its twin once converged); and on one frame alone the renderer's model
-    error can favour the twin."""
+def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stage, tracked_better: bool) -> bool:
+    """Whether the roll twin replaces the track at the end of its window.  Both are refined to
+    convergence (``cfg.twin_polish_iters`` LM iterations) on the frames ``checks`` ((mask, views or
+    None, main state, twin state, colour or None) each, see :func:`_twin_checks`).
+
+    Where every check frame has its colour (``cfg.twin_rgb``), the evidence of both cues is summed
+    over the frames: log(twin / track) of the converged silhouette costs and of the colour errors
+    (:func:`twin_colour_error`: the shading of the wrist's one-sided parts), each frame's clipped to
+    +-``cfg.twin_evidence_clip`` (one frame whose fit went astray, colour error 1.8x, does not outvote
+    four), and the twin replaces the track where that sum is negative.  A noisy mask's silhouette alone picks the truth over its twin
+    on 66 % of frames (dvrk_model, seeds 2-4, states converged from the truth), the colour on 83 %;
+    over 5 frames the sum picks it in 98 % of windows (silhouette sums alone: 69 % over 3).  The
+    silhouette's log ratios are larger where the mask is exact, and then weigh the more.
+
+    Without colour the twin replaces the track when its tracked costs were the lower
+    (``tracked_better``) and, converged, it still fits them better in sum: the tracked costs come from
+    a few LM iterations per frame, so they also measure how far each track lags the motion (with exact
+    masks a lagging track in the right basin summed 30 % more than its twin, dvrk replay), and on one
+    frame alone the renderer's model error can favour the twin."""
     checks = [c for c in checks if c[2] is not None and (c[0] is not None or c[1] is not None)]
+    colour = (cfg.twin_rgb and bool(checks) and all(c[0] is not None and c[4] is not None for c in checks))
     if cfg.twin_polish_iters <= 0 or not checks:
+        return tracked_better
+    if not (tracked_better or colour):
         return False
     t0 = time.perf_counter()
     lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4, w_prior_rot=0.0)
-    sums = [0.0, 0.0]
-    for mask, views, main, twin in checks:
+    ren = fine if fine is not None else renderer
+    sil, states = [], []            # per check frame: converged (track, twin) costs and states
+    for mask, views, main, twin, _ in checks:
         views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
+        c, st = [np.inf, np.inf], [None, None]
         for j, (T, q) in enumerate((main, twin)):
             try:
-                r = refine_lm(fine if fine is not None else renderer, model, views[0], views[1], torch.as_tensor(T),
-                              torch.as_tensor(q), lm)
-                sums[j] += float(r.loss[0]) if r.ok[0] else np.inf
+                r = refine_lm(ren, model, views[0], views[1], torch.as_tensor(T), torch.as_tensor(q), lm)
             except (RefineError, ValueError):
-                sums[j] += np.inf
+                continue
+            if r.ok[0]:
+                c[j], st[j] = float(r.loss[0]), (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
+        sil.append(c)
+        states.append(st)
+    sil = np.array(sil)
+    decided = None
+    if colour and np.isfinite(sil).all() and (sil > 0).all():
+        col = np.array([[twin_colour_error(ren, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size)
+                         for j in range(2)] for (mask, _, _, _, rgb), st in zip(checks, states)])
+        if np.isfinite(col).all() and (col > 0).all():
+            k = cfg.twin_evidence_clip
+            decided = float(np.clip(np.log(sil[:, 1] / sil[:, 0]), -k, k).sum()
+                            + np.clip(np.log(col[:, 1] / col[:, 0]), -k, k).sum()) < 0.0
+            stage["n_twin_colour"] = stage.get("n_twin_colour", 0) + 1
     stage["optimise"] += time.perf_counter() - t0
-    return sums[0] <= sums[1]
+    if decided is not None:
+        return decided
+    return tracked_better and sil[:, 0].sum() > sil[:, 1].sum()
+
+
+def twin_colour_error(renderer, model, camera, mask, image, T, q, size: int = 256) -> float:
+    """How badly the colour render of the state (``T``, ``q``) explains the frame's colour ``image``
+    in the distal crop (``size`` px: the wrist and jaws, where a state and its roll twin differ): the
+    mean squared residual over the pixels (inside the image) both the mask and the render cover, after a gain and offset
+    per channel fitted by least squares (the renderer's albedo and headlight shading are not the
+    video's) -> float (inf without overlap)."""
+    from .render.base import RenderSettings
+
+    Ks, obs, _ = make_views(camera, mask, image, size, 16)
+    K, o = Ks[-1], obs[-1]
+    out = renderer.render(torch.as_tensor(T, dtype=torch.float64)[None], torch.as_tensor(q, dtype=torch.float64)[None],
+                          K.double(), (size, size), RenderSettings(want_rgb=True, want_parts=False, want_depth=False))
+    sel = (o.mask.numpy() > 0.5) & (out.alpha[0].numpy() > 0.5) & (np.asarray(o.valid) > 0.5)   # (valid: inside the image)
+    if sel.sum() < 16:
+        return np.inf
+    a, b = out.rgb[0].numpy()[sel].reshape(-1, 3), o.rgb.numpy()[sel].reshape(-1, 3)
+    err = 0.0
+    for c in range(3):
+        A = np.stack([a[:, c], np.ones(len(a))], 1)
+        coef = np.linalg.lstsq(A, b[:, c], rcond=None)[0]
+        err += float(np.mean((A @ coef - b[:, c]) ** 2))
+    return err
 
 
 def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode, views=None):

@@ -57,11 +57,33 @@ def probe(path: str | os.PathLike) -> VideoInfo:
         c.close()
 
 
+class LazyImage:
+    """A frame's image made only when called (``image = lazy()``; made once, then kept): a tracker
+    that needs the colour of a few frames only does not convert every frame.  ``make``: a function
+    of no arguments returning the image."""
+
+    __slots__ = ("_make", "_img")
+
+    def __init__(self, make):
+        self._make, self._img = make, None
+
+    def __call__(self) -> np.ndarray:
+        if self._img is None:
+            self._img = self._make()
+            self._make = None
+        return self._img
+
+
+def image_of(x):
+    """The image of a frame item: ``x()`` for a :class:`LazyImage`, else ``x`` itself (an array or None)."""
+    return x() if isinstance(x, LazyImage) else x
+
+
 def iter_frames(path: str | os.PathLike, start: int = 0, stop: int | None = None,
-                rgb: bool = True) -> Iterator[tuple[int, np.ndarray | None, float]]:
+                rgb: bool | str = True) -> Iterator[tuple[int, np.ndarray | LazyImage | None, float]]:
     """Yield ``(index, rgb, time_s)`` for frames ``start <= index < stop``, decoding in order
     (``rgb=False``: every frame is still decoded, which finds damage and the frame count, but the
-    image is None)."""
+    image is None; ``rgb="lazy"``: a :class:`LazyImage` that converts the decoded frame on call)."""
     c = _open(path)
     try:
         s = c.streams.video[0]
@@ -81,7 +103,11 @@ def iter_frames(path: str | os.PathLike, start: int = 0, stop: int | None = None
             if i < start:
                 continue
             t = fr.pts * tb if fr.pts is not None and tb else i / fps
-            yield i, fr.to_ndarray(format="rgb24") if rgb else None, float(t)
+            if rgb == "lazy":
+                img = LazyImage(lambda fr=fr: fr.to_ndarray(format="rgb24"))
+            else:
+                img = fr.to_ndarray(format="rgb24") if rgb else None
+            yield i, img, float(t)
     finally:
         c.close()
 

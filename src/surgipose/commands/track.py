@@ -57,6 +57,15 @@ def _tracker(tool, refine_renderer: str = "mesh"):
     return model, PrimitiveRenderer(model, get_primitives(model)), fine
 
 
+def _undistorted_image(cam, f):
+    """A frame item's image undistorted (a lazy one stays lazy; None stays None)."""
+    from ..videoread import LazyImage
+
+    if isinstance(f, LazyImage):
+        return LazyImage(lambda: cam.undistort_image(f()))
+    return None if f is None else cam.undistort_image(f)
+
+
 def _undistorted_mask(cam, m):
     return None if m is None else cam.undistort_image(m.astype("uint8"), "nearest") > 0
 
@@ -90,12 +99,13 @@ def run_track(args):
     t0 = time.perf_counter()
     bar = tqdm(total=args.max_frames or n, unit="frame", desc="track")
     cfg = TrackConfig()
-    rgb = cfg.needs_rgb          # the default fits silhouettes: no frame is converted or undistorted
+    # the default fits silhouettes: a frame is converted (and undistorted) only where the roll twin's
+    # colour check asks for it (TrackConfig.twin_rgb)
+    rgb = True if cfg.needs_rgb else ("lazy" if cfg.twin_rgb else False)
     # the information smoother's input, made by the tracker from its own crops as it writes each row
     info = {} if smooth_cfg is not None and smooth_cfg.window > 1 and smooth_cfg.method == "information" else None
     summary = track_frames(renderer, model, cam.undistorted(),
-                           ((i, cam.undistort_image(f) if rgb else None, t)
-                            for i, f, t in iter_frames(args.video, 0, args.max_frames, rgb=rgb)),
+                           ((i, _undistorted_image(cam, f), t) for i, f, t in iter_frames(args.video, 0, args.max_frames, rgb=rgb)),
                            lambda i: _undistorted_mask(cam, masks[i]),
                            out / "kinematics.csv", cfg, resume=args.resume, progress=bar, fine=fine,
                            information=info)
