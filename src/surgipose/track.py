@@ -637,7 +637,12 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     sil = np.array(sil)
     decided = None
     if colour and np.isfinite(sil).all() and (sil > 0).all():
-        col = np.array([[twin_colour_error(ren, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size)
+        cr = ren
+        if getattr(ren, "backend", None) == "mesh" and ren.S > 2:   # 2 x 2 samples per pixel: half the time, the same ratios
+            from .render.mesh import MeshRenderer
+
+            cr = MeshRenderer(model, meshes=ren.meshes, supersample=2)
+        col = np.array([[twin_colour_error(cr, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size)
                          for j in range(2)] for (mask, _, _, _, rgb), st in zip(checks, states)])
         if np.isfinite(col).all() and (col > 0).all():
             k = cfg.twin_evidence_clip
