@@ -290,9 +290,9 @@ def information_sd(model, T_camera_shaft, q, H, cost) -> np.ndarray:
     sd_q = np.sqrt(np.maximum(np.diag(A @ S[6:, 6:] @ A.T), 0.0))
     T = np.asarray(T_camera_shaft, float)
     q = np.asarray(q, float)
-    tip = lambda qq: model.fk_numpy(qq)["tooltip"][:3, 3]
-    p0, h = tip(q), 1e-6
-    Jq = np.stack([(tip(q + h * e) - p0) / h for e in np.eye(3)], 1)
+    h = 1e-6                              # the tip and its joint derivatives from one batched FK
+    tips = model.fk_numpy(np.concatenate([q[None], q + h * np.eye(3)]))["tooltip"][:, :3, 3]
+    p0, Jq = tips[0], ((tips[1:] - tips[0]) / h).T
     rp = T[:3, :3] @ p0                   # d tip = omega x (R p) + dt + R (dp / dq) dq
     J = np.concatenate([-np.array([[0.0, -rp[2], rp[1]], [rp[2], 0.0, -rp[0]], [-rp[1], rp[0], 0.0]]), np.eye(3),
                         T[:3, :3] @ Jq], 1)

@@ -353,11 +353,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     n = int(sum(stats.values()))
     checks = {"run": int(stage.pop("n_joint_checks", 0)), "kept": int(stage.pop("n_joint_kept", 0))}
     backfilled = int(stage.pop("n_backfilled", 0))
+    colour_checks = int(stage.pop("n_twin_colour", 0))
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
             "joint_checks": checks,        # wrist / jaw re-checks run, and how many replaced the track
             "backfilled_rows": backfilled,  # rows after re-initialisations replaced by the backward fit
+            "twin_colour_checks": colour_checks,   # roll-twin windows decided with the frames' colour
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
 
