@@ -61,8 +61,9 @@ class TrackConfig:
     twin_polish_iters: int = 15        # ... and only when, both refined to convergence (this many LM iterations)
                                        # on twin_check_frames of those frames, the twin still fits them better in
                                        # sum (0: no check) ...
-    twin_check_frames: int = 5         # ... the first, the last and evenly between (one frame's model error can
-                                       # favour the twin of an exact mask: dvrk replay frame 10, 8 % lower)
+    twin_check_frames: int = 10        # ... the first, the last and evenly between (one frame's model error can
+                                       # favour the twin of an exact mask: dvrk replay frame 10, 8 % lower; with
+                                       # noisy masks each frame's evidence is weak: 10, every frame of the window)
     twin_rgb: bool = True              # ... and, where those frames' colour is known, the two decided by the silhouette
                                        # and the colour together (twin_colour_error: the shading of the wrist's one-sided
                                        # parts, which a noisy mask's silhouette cannot show; see _twin_replaces)
@@ -606,7 +607,8 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     +-``cfg.twin_evidence_clip`` (one frame whose fit went astray, colour error 1.8x, does not outvote
     four), and the twin replaces the track where that sum is negative.  A noisy mask's silhouette alone picks the truth over its twin
     on 66 % of frames (dvrk_model, seeds 2-4, states converged from the truth), the colour on 83 %;
-    over 5 frames the sum picks it in 98 % of windows (silhouette sums alone: 69 % over 3).  The
+    over 5 frames the sum picks it in 98 % of windows (silhouette sums alone: 69 % over 3); the
+    tracker checks every frame of its window (``cfg.twin_check_frames``).  The
     silhouette's log ratios are larger where the mask is exact, and then weigh the more.
 
     Without colour the twin replaces the track when its tracked costs were the lower
