@@ -65,7 +65,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import matrix_from_quat_xyzw, quat_xyzw_from_matrix, rotvec_from_matrix, rotvec_to_matrix
+from .geometry import matrix_from_quat_xyzw, np_skew, quat_xyzw_from_matrix, rotvec_from_matrix, rotvec_to_matrix
 from .joints import q_dvrk_to_model, q_model_to_dvrk
 from .table import KinematicsTable
 
@@ -286,7 +286,7 @@ def information_sd(model, T_camera_shaft, q, H, cost) -> np.ndarray:
     if not (np.isfinite(cost) and np.isfinite(H).all()) or np.trace(H) <= 0:
         return np.full(4, np.nan)
     S = np.linalg.inv(H + 1e-9 * np.trace(H) / 9.0 * np.eye(9)) * max(float(cost), 0.0)
-    A = np.array([[1.0, 0.0, 0.0], [0.0, 0.5, 0.5], [0.0, 1.0, -1.0]])      # model joints -> dVRK (joints.py)
+    A = q_model_to_dvrk(np.eye(3)).T      # model joints -> dVRK (linear)
     sd_q = np.sqrt(np.maximum(np.diag(A @ S[6:, 6:] @ A.T), 0.0))
     T = np.asarray(T_camera_shaft, float)
     q = np.asarray(q, float)
@@ -294,8 +294,7 @@ def information_sd(model, T_camera_shaft, q, H, cost) -> np.ndarray:
     tips = model.fk_numpy(np.concatenate([q[None], q + h * np.eye(3)]))["tooltip"][:, :3, 3]
     p0, Jq = tips[0], ((tips[1:] - tips[0]) / h).T
     rp = T[:3, :3] @ p0                   # d tip = omega x (R p) + dt + R (dp / dq) dq
-    J = np.concatenate([-np.array([[0.0, -rp[2], rp[1]], [rp[2], 0.0, -rp[0]], [-rp[1], rp[0], 0.0]]), np.eye(3),
-                        T[:3, :3] @ Jq], 1)
+    J = np.concatenate([-np_skew(rp), np.eye(3), T[:3, :3] @ Jq], 1)
     return np.append(sd_q, math.sqrt(max(float(np.trace(J @ S @ J.T)), 0.0)))
 
 

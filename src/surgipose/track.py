@@ -17,7 +17,7 @@ import torch
 
 from .camera import Camera
 from .coarse import CoarseConfig, coarse_estimate, joint_recheck
-from .crop import make_views
+from .crop import distal_window, make_observation, make_views
 from .geometry import rotation_angle
 from .joints import q_model_to_dvrk, roll_twin
 from .masks import fill_small_holes
@@ -605,8 +605,9 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     over the frames: log(twin / track) of the converged silhouette costs and of the colour errors
     (:func:`twin_colour_error`: the shading of the wrist's one-sided parts), each frame's clipped to
     +-``cfg.twin_evidence_clip`` (one frame whose fit went astray, colour error 1.8x, does not outvote
-    four), and the twin replaces the track where that sum is negative.  A noisy mask's silhouette alone picks the truth over its twin
-    on 66 % of frames (dvrk_model, seeds 2-4, states converged from the truth), the colour on 83 %;
+    four), and the twin replaces the track where that sum is negative.  A noisy mask's silhouette
+    alone picks the truth over its twin on 66 % of frames (dvrk_model, seeds 2-4, states converged
+    from the truth), the colour on 83 %;
     over 5 frames the sum picks it in 98 % of windows (silhouette sums alone: 69 % over 3); the
     tracker checks every frame of its window (``cfg.twin_check_frames``).  The
     silhouette's log ratios are larger where the mask is exact, and then weigh the more.
@@ -667,8 +668,7 @@ def twin_colour_error(renderer, model, camera, mask, image, T, q, size: int = 25
     video's) -> float (inf without overlap)."""
     from .render.base import RenderSettings
 
-    Ks, obs, _ = make_views(camera, mask, image, size, 16)
-    K, o = Ks[-1], obs[-1]
+    o, K, _ = make_observation(camera, mask, image, distal_window(mask), size)
     out = renderer.render(torch.as_tensor(T, dtype=torch.float64)[None], torch.as_tensor(q, dtype=torch.float64)[None],
                           K.double(), (size, size), RenderSettings(want_rgb=True, want_parts=False, want_depth=False))
     sel = (o.mask.numpy() > 0.5) & (out.alpha[0].numpy() > 0.5) & (np.asarray(o.valid) > 0.5)   # (valid: inside the image)
