@@ -129,6 +129,18 @@ def test_fk_matches_dvrk_dh_exactly(request, name):
     np.testing.assert_allclose(T["shaft"], np.broadcast_to(np.eye(4), T["shaft"].shape), atol=0)
 
 
+@pytest.mark.parametrize("name", ["builtin_tool", "lnd2026", "lnd2024"])
+def test_numpy_tooltip_equals_torch_fk(request, name):
+    """``tooltip_numpy`` (the tables', the sd's and the jump test's tool tip) is the torch FK's
+    ``"tooltip"`` for batches of any shape, jaws apart or not."""
+    model = request.getfixturevalue(name)
+    q = q_dvrk_to_model(_random_dvrk(40)).reshape(2, 20, 3)
+    ref = model.fk_numpy(q)["tooltip"]
+    np.testing.assert_allclose(model.tooltip_numpy(q), ref, atol=1e-14, rtol=0)
+    np.testing.assert_allclose(model.tooltip_numpy(q[0, 3]), ref[0, 3], atol=1e-14, rtol=0)
+    assert model.tooltip_numpy(q[0, 3]).shape == (4, 4)
+
+
 @pytest.mark.parametrize("name", ["builtin_tool", "lnd2026"])
 def test_fk_distances_pitch_yaw_tip(request, name):
     model = request.getfixturevalue(name)

@@ -228,7 +228,7 @@ def line_hypotheses(model, camera: Camera, mask: np.ndarray, cfg: CoarseConfig, 
     qs_w = [q_dvrk_to_model(np.array([p, y, j])) for p in np.radians(cfg.line_pitch_deg)
             for y in np.radians(cfg.line_yaw_deg) for j in np.radians(cfg.line_jaw_deg)]
     qs_w = np.array([q for q in qs_w if model.spec.limits.contains(q)])
-    tips = model.fk_numpy(qs_w)["tooltip"][:, :3, 3]              # (J, 3) tool tip in the shaft frame
+    tips = model.tooltip_numpy(qs_w)[:, :3, 3]              # (J, 3) tool tip in the shaft frame
     Ts, qs, tip_z = [], [], []
     z_band = f * 2 * model.shaft_radius / width
     pb = c + ((band - c) @ ax) * ax                      # the width's point on the shaft line

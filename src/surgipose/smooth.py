@@ -291,7 +291,7 @@ def information_sd(model, T_camera_shaft, q, H, cost) -> np.ndarray:
     T = np.asarray(T_camera_shaft, float)
     q = np.asarray(q, float)
     h = 1e-6                              # the tip and its joint derivatives from one batched FK
-    tips = model.fk_numpy(np.concatenate([q[None], q + h * np.eye(3)]))["tooltip"][:, :3, 3]
+    tips = model.tooltip_numpy(np.concatenate([q[None], q + h * np.eye(3)]))[:, :3, 3]
     p0, Jq = tips[0], ((tips[1:] - tips[0]) / h).T
     rp = T[:3, :3] @ p0                   # d tip = omega x (R p) + dt + R (dp / dq) dq
     J = np.concatenate([-np_skew(rp), np.eye(3), T[:3, :3] @ Jq], 1)

@@ -78,7 +78,7 @@ class KinematicsTable:
         """Build from estimates; the tool tip is computed with the model's FK."""
         T_cs = np.asarray(T_camera_shaft, dtype=float).reshape(-1, 4, 4)
         q = np.asarray(q, dtype=float).reshape(-1, 3)
-        T_st = model.fk_numpy(np.nan_to_num(q))["tooltip"].reshape(-1, 4, 4)
+        T_st = model.tooltip_numpy(np.nan_to_num(q)).reshape(-1, 4, 4)
         T_ct = T_cs @ T_st
         T_ct[~np.isfinite(q).all(1)] = np.nan
         return cls(np.asarray(frames, dtype=int), np.asarray(times, dtype=float), T_cs, q, T_ct, dict(extras or {}))

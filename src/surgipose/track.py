@@ -543,7 +543,7 @@ def _jumps(model, a, b, cfg: TrackConfig) -> bool:
     if cfg.jump_deg <= 0:
         return False
     (Ta, qa), (Tb, qb) = a, b
-    tip = model.fk_numpy(np.stack([qa, qb]))["tooltip"][:, :3, 3]
+    tip = model.tooltip_numpy(np.stack([qa, qb]))[:, :3, 3]
     move = np.linalg.norm((Ta[:3, :3] @ tip[0] + Ta[:3, 3]) - (Tb[:3, :3] @ tip[1] + Tb[:3, 3]))
     dj = np.abs(np.asarray(q_model_to_dvrk(qb)) - np.asarray(q_model_to_dvrk(qa)))
     return bool(np.degrees(rotation_angle(Ta[:3, :3], Tb[:3, :3])) > cfg.jump_deg or move > 1e-3 * cfg.jump_mm

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import trimesh
 
-from ..geometry import axis_angle_to_matrix, np_cross, np_invert
+from ..geometry import axis_angle_to_matrix, np_cross, np_invert, rotvec_to_matrix
 from ..errors import SurgiposeError
 from ..joints import JOINT_NAMES, JointLimits
 from . import _kinematics_kernels as _kin
@@ -407,6 +407,29 @@ class ToolModel:
             else:
                 gq[:, i] += sign * (w * (mom_p[:, sel].sum(1) - np_cross(o, gsum))).sum(1)
         return gT, gq
+
+    def tooltip_numpy(self, q) -> np.ndarray:
+        """T_shaft_tooltip (..., 4, 4) of joints ``q`` (..., 3): the ``"tooltip"`` of :meth:`fk`, in
+        float64 numpy without torch (the jaws' parent link from the compiled chain, then the yaw turn
+        and the fixed offset), about 30x faster for a few states."""
+        q = np.asarray(q, dtype=np.float64)
+        batch = q.shape[:-1]
+        q2 = np.ascontiguousarray(q.reshape(-1, 3))
+        j1 = self.joints[self.spec.joint_map["jaw_1"].urdf_joint]
+        m1, m2 = self.spec.joint_map["jaw_1"], self.spec.joint_map["jaw_2"]
+        T_parent = self._fk_links_jac(q2, [j1.parent])[0][:, 0]
+        i1, i2 = JOINT_NAMES.index("jaw_1"), JOINT_NAMES.index("jaw_2")
+        yaw = 0.5 * ((m1.sign * q2[:, i1] + m1.offset) + (m2.sign * q2[:, i2] + m2.offset))
+        c = self._cache.get("tooltip_consts")
+        if c is None:
+            axis = np.asarray(j1.axis, float) / np.linalg.norm(j1.axis)
+            c = self._cache["tooltip_consts"] = (np.asarray(j1.origin, float), axis,
+                                                 np.asarray(self.spec.T_yaw_tooltip, float))
+        origin, axis, T_yt = c
+        Rm = np.zeros((len(q2), 4, 4))
+        Rm[:, :3, :3] = rotvec_to_matrix(yaw[:, None] * axis)
+        Rm[:, 3, 3] = 1.0
+        return (T_parent @ origin @ Rm @ T_yt).reshape(batch + (4, 4))
 
     def fk_numpy(self, q) -> dict[str, np.ndarray]:
         out = self.fk(torch.as_tensor(np.asarray(q, dtype=float)))
