@@ -121,8 +121,10 @@ def _drawn_cells(r, uvz, vis, H):
 def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, mesh, which):
     """The silhouette pass fills cells from the winding of the drawn triangles' boundary chain: the
     same cells as filling each triangle, with and without back-face culling, for crops that see the
-    whole tool, part of it (chunks culled: the chain then runs along their seams) or that cut through
-    the camera plane (triangles behind it not drawn); the accumulator is left zero for the next call.
+    whole tool, part of it (chunks outside the crop: the chain still holds their outlines, which wind
+    around none of its cells) or that cut through the camera plane (triangles behind it not drawn);
+    the accumulator is left zero for the next call.  Two crops of one state share the signs and the
+    chain (the tracker's whole-mask and distal crops): the second crop's cells are its own.
     The dvrk_model LND's CAD meshes add open, non-manifold and degenerate triangles."""
     if which == "dvrk_model":
         from conftest import LND_2026, need_shared
@@ -136,6 +138,7 @@ def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, me
     n_part = n_near = 0
     for k, (T, q, K) in enumerate(random_views(tool, 24, 64, seed=31)):
         T, K = np.array(T, float), np.array(K, float)
+        K0 = K.copy()
         if k % 3 == 1:
             K[:2, 2] += rng.uniform(-50, 50, 2)           # off centre: part of the tool outside the crop
         if k % 3 == 2:
@@ -147,6 +150,20 @@ def test_silhouette_fill_from_the_outline_equals_drawing_every_triangle(tool, me
             buf, _, _, cov, fs = r._raster(uvz, xyz, vis, 64, 64, False)
             ref = _drawn_cells(r, uvz, vis, 64)
             np.testing.assert_array_equal(buf, ref)
+            state = (T.tobytes(), np.asarray(q, float).tobytes())
+            K2 = K0 * np.array([[0.5], [0.5], [1.0]])       # the same state at half scale first, then this crop
+            K2[:2, 2] += 9.0
+            a = r._pose(T, np.asarray(q, float), K2, 48, 48)
+            r._raster(a[1], a[2], a[4], 48, 48, False, state)
+            assert r._topo[0] == state
+            X, uvz, xyz, tw, vis = r._pose(T, np.asarray(q, float), K, 64, 64)
+            shared = r._raster(uvz, xyz, vis, 64, 64, False, state)
+            np.testing.assert_array_equal(shared[0], ref)
+            # the area signs are the same where both crops' coordinates make them clear of rounding (a
+            # sign that is clear in one crop is the true sign in both: the crops scale and shift the image)
+            both = (shared[4] != 0) & (fs != 0)
+            np.testing.assert_array_equal(shared[4][both], fs[both])
+            assert both.sum() >= 0.999 * len(fs[fs != 0])
             assert not r._fill_scratch[(64, 64)][0].any() and not r._chain[0].any()
             # the outline candidates' fold test from the area signs is the geometric one (opposite
             # vertices on one side of the projected edge, which the kernel computes where a sign is 0,

@@ -2,7 +2,7 @@
 
 * Rasterisation: the silhouette is a supersampled (S x S per pixel) buffer whose cell centres are
   the sample points; pixel coverage = covered cells / S^2.  It is filled from the boundary chain of
-  the drawn triangles (:func:`face_signs`, :func:`contour_chain`, :func:`winding_fill`: a cell is
+  the drawn triangles (:func:`face_signs`, :func:`chain_edges`, :func:`winding_fill`: a cell is
   covered where the chain winds around it); depth, part and headlight shading come from a z-buffer
   over the same cells, every triangle filled span by span (:func:`raster`), when they are wanted.
 * Derivatives by edge sampling: the coverage of a pixel changes only where the outline of the
@@ -171,15 +171,15 @@ def face_signs(xyz, faces, face_cull, chunk_faces, vis, w, fs):
 
 
 @nb.njit(cache=True)
-def contour_chain(w, face_edge, face_edge_sign, edges, xyz, coef, out_seg, out_c):
+def chain_edges(w, face_edge, face_edge_sign, coef, out_e, out_c):
     """The boundary of the drawn triangles as a 1-chain: each triangle of sign ``w`` = +-1 adds its
     three edges, traversed in its own vertex order, times ``w`` (so that each encloses +1); an edge
     shared by two drawn triangles of one surface cancels.  ``face_edge`` (F, 3): the edge (index into
     the edge list) from vertex k to k + 1 of each triangle, ``face_edge_sign`` +1 where that runs
-    from edges[e, 0] to edges[e, 1].  Writes, in edge order, each edge whose coefficient is not 0 as
-    its end points in cell coordinates (``xyz``, :func:`transform`) ``out_seg`` (., 4) = (x0, y0, x1, y1)
-    from edges[e, 0] to edges[e, 1], and the coefficient as run that way ``out_c``; returns their
-    number.  ``coef`` (E,) int32 scratch, zero on entry and left zero."""
+    from edges[e, 0] to edges[e, 1].  Writes, in edge order, each edge whose coefficient is not 0
+    ``out_e`` and the coefficient as run from edges[e, 0] to edges[e, 1] ``out_c``; returns their
+    number.  ``coef`` (E,) int32 scratch, zero on entry and left zero.  The chain depends on the
+    state only (not on the crop: :func:`chain_segments` places it in one)."""
     for f in range(len(w)):
         s = w[f]
         if s != 0:
@@ -188,24 +188,33 @@ def contour_chain(w, face_edge, face_edge_sign, edges, xyz, coef, out_seg, out_c
     n = 0
     for e in range(len(coef)):
         if coef[e] != 0:
-            i, j = edges[e, 0], edges[e, 1]
-            out_seg[n, 0], out_seg[n, 1], out_seg[n, 2], out_seg[n, 3] = xyz[i, 0], xyz[i, 1], xyz[j, 0], xyz[j, 1]
+            out_e[n] = e
             out_c[n] = coef[e]
             coef[e] = 0
             n += 1
     return n
 
 
+@nb.njit(cache=True)
+def chain_segments(chain_e, edges, xyz, out_seg):
+    """The end points of the chain's edges ``chain_e`` (:func:`chain_edges`) in a crop's cell
+    coordinates ``xyz`` (:func:`transform`): ``out_seg`` (., 4) = (x0, y0, x1, y1) from edges[e, 0] to
+    edges[e, 1]."""
+    for k in range(len(chain_e)):
+        i, j = edges[chain_e[k], 0], edges[chain_e[k], 1]
+        out_seg[k, 0], out_seg[k, 1], out_seg[k, 2], out_seg[k, 3] = xyz[i, 0], xyz[i, 1], xyz[j, 0], xyz[j, 1]
+
+
 @nb.njit(cache=True, parallel=True)
 def winding_fill(chain_seg, chain_c, n, H, W, S, acc, span, buf, cov):
-    """Fill ``buf`` (H*S, W*S) uint8 with the cells whose centre the chain (:func:`contour_chain`)
+    """Fill ``buf`` (H*S, W*S) uint8 with the cells whose centre the chain (:func:`chain_edges`)
     winds around at least once, i.e. that at least one drawn triangle covers: the same cells as
     :func:`raster` draws (up to centres exactly on an outline edge), from the outline alone.  Each
     chain edge adds its coefficient to the cells right of where it crosses each cell row (rows
     half-open in y, so a vertex on a row counts once; crossings left of the crop count from column 0),
     then every row is summed from the left.  ``acc`` (H*S, W*S) int16 scratch, zero on entry and left
     zero; ``span`` (H*S, 2) int64 scratch.  Also the pixel coverage ``cov`` (H, W), as :func:`coverage`.
-    ``chain_seg``, ``chain_c``: the chain's n edges (:func:`contour_chain`).  Parallel over NBLOCK bands
+    ``chain_seg``, ``chain_c``: the chain's n edges (:func:`chain_segments`, :func:`chain_edges`).  Parallel over NBLOCK bands
     of whole pixel rows (each writes only its own rows)."""
     HS, WS = H * S, W * S
     rows = ((H + NBLOCK - 1) // NBLOCK) * S

@@ -209,9 +209,11 @@ class MeshRenderer:
         self._memo = None
         self._gn_scratch = {}     # (H, W) -> Gauss-Newton scratch buffers, kept zero between calls
         self._fill_scratch = {}   # (H, W) -> winding-fill accumulator and row spans, accumulator kept zero
-        ms = self.meshes          # the silhouette fill's chain: coefficients (kept zero), edges' end points, coefficients
-        self._chain = (np.zeros(len(ms.edges), np.int32), np.empty((len(ms.edges), 4)),
-                       np.empty(len(ms.edges), np.int32))
+        ms = self.meshes          # the silhouette fill's chain scratch: coefficients (kept zero), edges, their coefficients,
+        self._chain = (np.zeros(len(ms.edges), np.int32), np.empty(len(ms.edges), np.int32),   # and end points
+                       np.empty(len(ms.edges), np.int32), np.empty((len(ms.edges), 4)))
+        self._all_chunks = np.ones(len(ms.chunk_link), np.uint8)
+        self._topo = None         # (state key, its triangle signs and outline chain): shared by its crops
         self._edge_fold = mk.edge_folds(ms.opp, ms.edge_face_sign)   # the outline sampling's fold test
         self._drawn = {}          # the last two silhouettes gauss_newton drew: (state, K, H, W) -> pose and raster
         if meshes is None:
@@ -236,9 +238,11 @@ class MeshRenderer:
                               for T, q, K in random_views(self.model, n_views, size, seed=1)]
             base = [self.render(T, q, K, (size, size), st).alpha for T, q, K in views]
             ms.face_cull[sel] = 1
+            self._topo = None     # the signs of a state depend on the culling
             if any(float((self.render(T, q, K, (size, size), st).alpha - a).abs().sum()) > tol * max(float(a.sum()), 1.0)
                    for (T, q, K), a in zip(views, base)):
                 ms.face_cull[sel] = 0
+                self._topo = None
 
     # -------------------------------------------------------------- posing
     def _pose(self, T: np.ndarray, q: np.ndarray, K: np.ndarray, H: int, W: int):
@@ -278,33 +282,53 @@ class MeshRenderer:
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
         return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
 
-    def _raster(self, uvz, xyz, vis, H, W, full):
+    def _signs(self, xyz, state=None):
+        """The drawn triangles' signs ``w``, all triangles' projected-area signs ``fs``
+        (:func:`mk.face_signs`) and the outline chain of the drawn ones (:func:`mk.chain_edges`: edge
+        indices and coefficients) of the state whose cell coordinates are ``xyz``, for every chunk,
+        not only a crop's: a chunk outside the crop adds closed loops outside it, which wind around
+        none of its cells, so each crop's fill is the same.  None of it depends on the crop (its
+        intrinsics scale and shift the image), so the crops of one state share it: ``state`` is the
+        state's key (None: not kept) -> (w, fs, chain_e, chain_c)."""
+        if state is not None and self._topo is not None and self._topo[0] == state:
+            return self._topo[1]
+        ms = self.meshes
+        w, fs = np.empty(len(ms.faces), np.int8), np.empty(len(ms.faces), np.int8)
+        mk.face_signs(xyz, ms.faces, ms.face_cull, ms.chunk_faces, self._all_chunks, w, fs)
+        coef, ce, cc, _ = self._chain
+        n = mk.chain_edges(w, ms.face_edge, ms.face_edge_sign, coef, ce, cc)
+        topo = (w, fs, ce[:n].copy(), cc[:n].copy())
+        if state is not None:
+            self._topo = (state, topo)
+        return topo
+
+    def _raster(self, uvz, xyz, vis, H, W, full, state=None):
         """-> (cells covered, with ``full`` their depth and nearest triangle (else None), pixel
         coverage, the triangles' projected-area signs for :meth:`_samples`).  The silhouette alone is
-        filled from the outline of the drawn triangles (:func:`mk.winding_fill`): the same cells as
-        drawing every triangle, at about half the cost."""
+        filled from the outline of the drawn triangles (:meth:`_signs`, :func:`mk.winding_fill`): the
+        same cells as drawing every triangle, at about half the cost; ``state``: the key of the state,
+        whose signs and outline the crops of that state share."""
         S, ms = self.S, self.meshes
-        w, fs = np.empty(len(ms.faces), np.int8), np.empty(len(ms.faces), np.int8)
-        mk.face_signs(xyz, ms.faces, ms.face_cull, ms.chunk_faces, vis, w, fs)
         if full:
+            w, fs = np.empty(len(ms.faces), np.int8), np.empty(len(ms.faces), np.int8)
+            mk.face_signs(xyz, ms.faces, ms.face_cull, ms.chunk_faces, vis, w, fs)
             buf = np.zeros((H * S, W * S), np.uint8)
             zbuf, fbuf = np.zeros((H * S, W * S)), np.zeros((H * S, W * S), np.int64)
             mk.raster(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, H, W, S, buf, zbuf, fbuf)
-        else:
-            buf = np.empty((H * S, W * S), np.uint8)
-            zbuf = fbuf = None
-            coef, ce, cc = self._chain
-            scratch = self._fill_scratch.get((H, W))
-            if scratch is None:
-                scratch = self._fill_scratch[(H, W)] = (np.zeros((H * S, W * S), np.int16),
-                                                        np.empty((H * S, 2), np.int64))
-            n = mk.contour_chain(w, ms.face_edge, ms.face_edge_sign, ms.edges, xyz, coef, ce, cc)
-            cov = np.empty((H, W))
-            mk.winding_fill(ce, cc, n, H, W, S, *scratch, buf, cov)
-        if full:
             cov = np.empty((H, W))
             mk.coverage(buf, H, W, S, cov)
-        return buf, zbuf, fbuf, cov, fs
+            return buf, zbuf, fbuf, cov, fs
+        _, fs, chain_e, chain_c = self._signs(xyz, state)
+        seg = self._chain[3]
+        mk.chain_segments(chain_e, ms.edges, xyz, seg)
+        scratch = self._fill_scratch.get((H, W))
+        if scratch is None:
+            scratch = self._fill_scratch[(H, W)] = (np.zeros((H * S, W * S), np.int16),
+                                                    np.empty((H * S, 2), np.int64))
+        buf = np.empty((H * S, W * S), np.uint8)
+        cov = np.empty((H, W))
+        mk.winding_fill(seg, chain_c, len(chain_e), H, W, S, *scratch, buf, cov)
+        return buf, None, None, cov, fs
 
     def _samples(self, uvz, X, tw, vis, buf, H, W, K, fs):
         """Outline samples (:func:`mk.edge_samples`) of the state drawn into ``buf`` (``fs``: its
@@ -367,7 +391,7 @@ class MeshRenderer:
         drawn = self._drawn.get(key)    # the same state drawn again (a start scored, then refined from)
         if drawn is None:
             X, uvz, xyz, tw, vis = self._pose(T0, q0, K, H, W)
-            buf, _, _, cov, fs = self._raster(uvz, xyz, vis, H, W, False)
+            buf, _, _, cov, fs = self._raster(uvz, xyz, vis, H, W, False, key[:2])
             if len(self._drawn) >= 2:
                 self._drawn.pop(next(iter(self._drawn)))
             self._drawn[key] = (X, uvz, tw, vis, buf, cov, fs)
@@ -477,7 +501,7 @@ class _MeshRenderFn(torch.autograd.Function):
         saved = []
         for b in range(B):
             X, uvz, xyz, tw, vis = r._pose(Tn[b], qn[b], Kn[b], H, W)
-            buf, zbuf, fbuf, alpha[b], fs = r._raster(uvz, xyz, vis, H, W, full)
+            buf, zbuf, fbuf, alpha[b], fs = r._raster(uvz, xyz, vis, H, W, full, (Tn[b].tobytes(), qn[b].tobytes()))
             if full:
                 pa, rg, de = np.zeros((len(PARTS), H, W)), np.zeros((H, W, 3)), np.zeros((H, W))
                 mk.resolve(buf, zbuf, fbuf, r.meshes.face_part, r._face_rgb(X), H, W, r.S, pa, rg, de)
