@@ -5,6 +5,9 @@ single-image estimate (coarse + refinement) on each frame, then
 * wrist pitch / yaw / jaw against the encoder readings, and whether the 180-degree roll twin of the
   estimate (the same silhouette but for small asymmetries, see README "What a silhouette cannot tell";
   pitch and yaw mirrored) is nearer to them; the medians are also given up to that twin,
+* the tracker's colour cue for the roll twin (:func:`surgipose.track.twin_colour_error`, on the
+  frame's colour): the estimate and its twin, each refined, and which of the two the colour favours,
+  against which is nearer the encoders,
 * distance to the peer's estimate (optimized_ctr: frame-4 origin in mm, shaft axis in degrees),
 * consistency spread: camera and robot base did not move, so T_camera_shaft . inv(T_base_shaft(q1..q4))
   should be the same for all 10; each frame's shaft pose is predicted from every other frame's
@@ -34,6 +37,7 @@ from surgipose.render.fit import get_primitives
 from surgipose.render.mesh import MeshRenderer
 from surgipose.render.primitives import PrimitiveRenderer
 from surgipose.tool import load_tool
+from surgipose.track import twin_colour_error
 
 ROOT = Path(__file__).resolve().parents[2] / "shared/bench-data/ucsd-bbox-dvrk-calibration"
 K_B = np.array([[882.99611514, 0, 445.06146749], [0, 882.99611514, 190.24049547], [0, 0, 1]])
@@ -97,8 +101,10 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     ours, peers, bases, tiles = [], [], [], []
     print(f"tool {model.name}; intrinsics B; {len(rows)} real frames; final refinement: {a.fine}")
-    print(f"{'sample':>6} {'IoU':>6} {'pitch_err':>9} {'yaw_err':>8} {'jaw_err':>8} {'twin':>5} {'peer_mm':>8} {'peer_deg':>8} "
-          f"{'s':>5}")
+    colour_ren = MeshRenderer(model, meshes=fine.meshes, supersample=2) if fine is not None else renderer   # as the tracker
+    print(f"{'sample':>6} {'IoU':>6} {'pitch_err':>9} {'yaw_err':>8} {'jaw_err':>8} {'twin':>5} {'col_lr':>7} {'sil_lr':>7} {'peer_mm':>8} "
+          f"{'peer_deg':>8} {'s':>5}")
+    colour = []       # (log colour error ratio twin / estimate, the twin is nearer the encoders, decisive)
     stats = []
     for r in rows:
         rgb = cv2.imread(str(ROOT / r["rgb_file"]))[..., ::-1].copy()
@@ -122,13 +128,21 @@ def main():
         err = np.degrees(d - enc)
         err_twin = np.degrees(q_model_to_dvrk(roll_twin(T, q)[1]) - enc)
         twin = float(np.abs(err_twin[:2]).sum()) < float(np.abs(err[:2]).sum())    # nearer in pitch + yaw
+        # the colour cue the tracker weighs against the silhouette (the twin refined as the estimate was)
+        rt = refine_lm(final, model, Ks, obs, *map(torch.tensor, roll_twin(T, q)), LMConfig(max_iters=10))
+        ce = [twin_colour_error(colour_ren, model, cam, mask, rgb, S, qq)
+              for S, qq in ((T, q), (rt.T_camera_shaft[0].numpy(), rt.q[0].numpy()))]
+        lr = math.log(ce[1] / ce[0]) if min(ce) > 0 and np.isfinite(ce).all() else float("nan")
+        sl = math.log(float(rt.loss[0]) / float(res.loss[0]))
+        decisive = abs(float(np.abs(err_twin[:2]).sum()) - float(np.abs(err[:2]).sum())) > 10.0
+        colour.append((lr, twin, decisive))
         Tp = np.eye(4)
         Tp[:3, :3] = rotvec_to_matrix([float(r["ctr_rx"]), float(r["ctr_ry"]), float(r["ctr_rz"])])
         Tp[:3, 3] = [float(r["ctr_tx_m"]), float(r["ctr_ty_m"]), float(r["ctr_tz_m"])]
         pm = np.linalg.norm(T[:3, 3] - Tp[:3, 3]) * 1e3
         pd = math.degrees(math.acos(np.clip(T[:3, 2] @ Tp[:3, 2], -1, 1)))
         print(f"{r['sample']:>6} {iou:>6.3f} {err[0]:>9.1f} {err[1]:>8.1f} {err[2]:>8.1f} {'yes' if twin else 'no':>5} "
-              f"{pm:>8.1f} {pd:>8.1f} {dt:>5.1f}")
+              f"{lr:>+7.3f} {sl:>+7.3f} {pm:>8.1f} {pd:>8.1f} {dt:>5.1f}")
         stats.append((iou, *np.abs(err), pm, pd, *np.abs(err_twin if twin else err), twin))
         ours.append(T)
         peers.append(Tp)
@@ -143,6 +157,9 @@ def main():
           f"|jaw| {np.median(s[:, 3]):.1f} deg, to peer {np.median(s[:, 4]):.1f} mm / {np.median(s[:, 5]):.1f} deg")
     print(f"up to the roll twin ({int(s[:, 9].sum())} of {len(s)} nearer as the twin): |pitch| {np.median(s[:, 6]):.1f} deg, "
           f"|yaw| {np.median(s[:, 7]):.1f} deg, |jaw| {np.median(s[:, 8]):.1f} deg")
+    dec = [(lr < 0) == tw for lr, tw, d in colour if d and np.isfinite(lr)]
+    print(f"roll-twin colour cue (log error ratio twin / estimate, median {np.nanmedian([c[0] for c in colour]):+.3f}): "
+          f"favours the state nearer the encoders on {sum(dec)} of {len(dec)} frames where pitch + yaw decide (> 10 deg apart)")
     so, sp = spread(ours, bases), spread(peers, bases)
     print(f"consistency spread (median / max): ours {so[0]:.1f} / {so[1]:.1f} mm, {so[2]:.1f} / {so[3]:.1f} deg; "
           f"peer {sp[0]:.1f} / {sp[1]:.1f} mm, {sp[2]:.1f} / {sp[3]:.1f} deg")
