@@ -360,12 +360,12 @@ def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisatio
         assert len(w[i]) == 1 and w[i].pop() == pytest.approx((20.0 * c, max(q0, cfg.q_prior * c)), rel=1e-9), i
     base = trk.TrackConfig()
     assert trk._held(base, 0.0) is base and trk._held(trk.TrackConfig(rot_prior=0.0, q_prior=0.0), 1e-3).lm.w_prior_rot == 0.0
-    held, low = trk._held(base, 1e-3), trk._held(base, 1e-5)
+    held, low = trk._held(base, 1e-2), trk._held(base, 1e-5)
     for k in ("lm", "fine_lm", "exact_lm"):
-        assert getattr(held, k).w_prior_rot == pytest.approx(base.rot_prior * 1e-3)
-        assert getattr(held, k).w_prior_q == pytest.approx(max(base.q_prior * 1e-3, getattr(base, k).w_prior_q))
+        assert getattr(held, k).w_prior_rot == pytest.approx(base.rot_prior * 1e-2)
+        assert getattr(held, k).w_prior_q == pytest.approx(max(base.q_prior * 1e-2, getattr(base, k).w_prior_q))
         assert getattr(low, k).w_prior_q == getattr(base, k).w_prior_q      # never below the config's own
-    assert base.lm.w_prior_rot == 0.0 and base.q_prior * 1e-3 > base.lm.w_prior_q
+    assert base.lm.w_prior_rot == 0.0 and base.q_prior * 1e-2 > base.lm.w_prior_q
 
 
 @pytest.mark.parametrize("held_better", [True, False])

@@ -76,7 +76,7 @@ class TrackConfig:
                                        # that start): a noisy mask's fit wanders along what its silhouette barely
                                        # shows (inclination against wrist pitch, roll against yaw), an exact one's
                                        # costs ~1e-5 and is barely held (0: off) ...
-    q_prior: float = 20.0              # ... and the joints' prior (the LMs' w_prior_q) at least this x that cost
+    q_prior: float = 5.0               # ... and the joints' prior (the LMs' w_prior_q) at least this x that cost
     rot_prior_after: int = 10          # ... from this many frames after a re-initialisation on (a fresh start may sit
                                        # on a near tie of the silhouette, which the next frames' motion breaks;
                                        # a suspect fit meanwhile is also fitted held, and the lower cost wins)
