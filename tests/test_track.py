@@ -446,7 +446,8 @@ def test_frames_after_a_reinitialisation_are_fitted_again_backward(tmp_path, bui
     st = list(est.extras["status"])
     assert st == ["reinitialised"] + ["tracked"] * 13
     err = np.linalg.norm(est.T_camera_tooltip[:, :3, 3] - gt.T_camera_tooltip[:14, :3, 3], axis=1) * 1e3
-    assert err[5:].max() < 0.6                        # the forward track has settled (within this clip's spread)
+    assert err[5:].max() < 0.7                        # settled (within this clip's spread: a backward fit the cost
+                                                      # accepts may be 0.6 mm off where the forward one was 0.45)
     if backfill:
         assert s["backfilled_rows"] >= 1 and err[:4].max() < 1.0      # the re-initialisation's row too
         assert float(est.extras["loss"][0]) < 1e-3
