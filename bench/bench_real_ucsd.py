@@ -37,7 +37,7 @@ from surgipose.render.fit import get_primitives
 from surgipose.render.mesh import MeshRenderer
 from surgipose.render.primitives import PrimitiveRenderer
 from surgipose.tool import load_tool
-from surgipose.track import twin_colour_error
+from surgipose.track import twin_colour_error, twin_colour_renderer
 
 ROOT = Path(__file__).resolve().parents[2] / "shared/bench-data/ucsd-bbox-dvrk-calibration"
 K_B = np.array([[882.99611514, 0, 445.06146749], [0, 882.99611514, 190.24049547], [0, 0, 1]])
@@ -101,7 +101,7 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     ours, peers, bases, tiles = [], [], [], []
     print(f"tool {model.name}; intrinsics B; {len(rows)} real frames; final refinement: {a.fine}")
-    colour_ren = MeshRenderer(model, meshes=fine.meshes, supersample=2) if fine is not None else renderer   # as the tracker
+    colour_ren = twin_colour_renderer(final, model)          # as the tracker draws the colour
     print(f"{'sample':>6} {'IoU':>6} {'pitch_err':>9} {'yaw_err':>8} {'jaw_err':>8} {'twin':>5} {'col_lr':>7} {'sil_lr':>7} {'peer_mm':>8} "
           f"{'peer_deg':>8} {'s':>5}")
     colour = []       # (log colour error ratio twin / estimate, the twin is nearer the encoders, decisive)

@@ -642,11 +642,7 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     sil = np.array(sil)
     decided = None
     if colour and np.isfinite(sil).all() and (sil > 0).all():
-        cr = ren
-        if getattr(ren, "backend", None) == "mesh" and ren.S > 2:   # 2 x 2 samples per pixel: half the time, the same ratios
-            from .render.mesh import MeshRenderer
-
-            cr = MeshRenderer(model, meshes=ren.meshes, supersample=2)
+        cr = twin_colour_renderer(ren, model)
         col = np.array([[twin_colour_error(cr, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size)
                          for j in range(2)] for (mask, _, _, _, rgb), st in zip(checks, states)])
         if np.isfinite(col).all() and (col > 0).all():
@@ -658,6 +654,16 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     if decided is not None:
         return decided
     return tracked_better and sil[:, 0].sum() > sil[:, 1].sum()
+
+
+def twin_colour_renderer(renderer, model):
+    """The renderer :func:`twin_colour_error` draws with: a mesh renderer at 2 x 2 samples per pixel
+    (half the time of 4 x 4, the same ratios), sharing ``renderer``'s meshes; any other as it is."""
+    if getattr(renderer, "backend", None) == "mesh" and renderer.S > 2:
+        from .render.mesh import MeshRenderer
+
+        return MeshRenderer(model, meshes=renderer.meshes, supersample=2)
+    return renderer
 
 
 def twin_colour_error(renderer, model, camera, mask, image, T, q, size: int = 256) -> float:

@@ -283,13 +283,12 @@ class MeshRenderer:
         return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
 
     def _signs(self, xyz, state=None):
-        """The drawn triangles' signs ``w``, all triangles' projected-area signs ``fs``
-        (:func:`mk.face_signs`) and the outline chain of the drawn ones (:func:`mk.chain_edges`: edge
-        indices and coefficients) of the state whose cell coordinates are ``xyz``, for every chunk,
-        not only a crop's: a chunk outside the crop adds closed loops outside it, which wind around
+        """All triangles' projected-area signs ``fs`` (:func:`mk.face_signs`) and the outline chain of
+        the drawn ones (:func:`mk.chain_edges`: edge indices and coefficients) of the state whose cell
+        coordinates are ``xyz``, for every chunk, not only a crop's: a chunk outside the crop adds closed loops outside it, which wind around
         none of its cells, so each crop's fill is the same.  None of it depends on the crop (its
         intrinsics scale and shift the image), so the crops of one state share it: ``state`` is the
-        state's key (None: not kept) -> (w, fs, chain_e, chain_c)."""
+        state's key (None: not kept) -> (fs, chain_e, chain_c)."""
         if state is not None and self._topo is not None and self._topo[0] == state:
             return self._topo[1]
         ms = self.meshes
@@ -297,7 +296,7 @@ class MeshRenderer:
         mk.face_signs(xyz, ms.faces, ms.face_cull, ms.chunk_faces, self._all_chunks, w, fs)
         coef, ce, cc, _ = self._chain
         n = mk.chain_edges(w, ms.face_edge, ms.face_edge_sign, coef, ce, cc)
-        topo = (w, fs, ce[:n].copy(), cc[:n].copy())
+        topo = (fs, ce[:n].copy(), cc[:n].copy())
         if state is not None:
             self._topo = (state, topo)
         return topo
@@ -309,16 +308,14 @@ class MeshRenderer:
         same cells as drawing every triangle, at about half the cost; ``state``: the key of the state,
         whose signs and outline the crops of that state share."""
         S, ms = self.S, self.meshes
+        fs, chain_e, chain_c = self._signs(xyz, state)
         if full:
-            w, fs = np.empty(len(ms.faces), np.int8), np.empty(len(ms.faces), np.int8)
-            mk.face_signs(xyz, ms.faces, ms.face_cull, ms.chunk_faces, vis, w, fs)
             buf = np.zeros((H * S, W * S), np.uint8)
             zbuf, fbuf = np.zeros((H * S, W * S)), np.zeros((H * S, W * S), np.int64)
             mk.raster(uvz, ms.faces, ms.face_cull, ms.chunk_faces, vis, H, W, S, buf, zbuf, fbuf)
             cov = np.empty((H, W))
             mk.coverage(buf, H, W, S, cov)
             return buf, zbuf, fbuf, cov, fs
-        _, fs, chain_e, chain_c = self._signs(xyz, state)
         seg = self._chain[3]
         mk.chain_segments(chain_e, ms.edges, xyz, seg)
         scratch = self._fill_scratch.get((H, W))
