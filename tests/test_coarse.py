@@ -190,6 +190,34 @@ def test_joint_scan_finds_a_jaw_between_the_grid_points(setup):
     assert _joint_scan(r, model, K, obs, Tg, start, c0, replace(cfg, scan_rounds=0), w) is None
 
 
+def test_jaw_scan_frees_a_stuck_jaw_and_leaves_the_truth(setup):
+    """jaw_scan (the tracker's search for a jaw stuck on its own local minimum): from a start with one
+    jaw 30 deg off and the others right, it returns that jaw within half a scan step of the truth and
+    the others as they were; from the truth it returns None (nothing scores 2 % better)."""
+    from surgipose.coarse import CoarseConfig, jaw_scan
+    from surgipose.crop import make_views
+    from surgipose.joints import q_dvrk_to_model
+    from surgipose.render.base import RenderSettings
+
+    model, r, cam = setup
+    Tg, _, _ = _frames(model, cam, 1, seed=11)[0]
+    qg = q_dvrk_to_model(np.radians([-36.5, -36.1, 42.1]))
+    mask = r.render(torch_t(Tg), torch_t(qg), torch_t(cam.K), (cam.height, cam.width),
+                    RenderSettings(want_rgb=False, want_parts=False, want_depth=False)).alpha[0].numpy() > 0.5
+    cfg = CoarseConfig()
+    _, _, wins = make_views(cam, mask, None, cfg.refine_size, cfg.full_size)
+    for j in (1, 2):
+        start = qg.copy()
+        start[j] += np.radians(30.0) if j == 1 else np.radians(-30.0)
+        assert model.spec.limits.contains(start)
+        q = jaw_scan(r, model, cam, mask, wins[-1], Tg, start, cfg)
+        assert q is not None and model.spec.limits.contains(q)
+        assert np.degrees(abs(q[j] - qg[j])) <= cfg.scan_step_deg / 2 + 1e-6
+        others = [k for k in range(3) if k != j]
+        np.testing.assert_allclose(q[others], start[others])
+    assert jaw_scan(r, model, cam, mask, wins[-1], Tg, qg, cfg) is None
+
+
 def torch_t(x):
     import torch
 

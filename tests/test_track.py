@@ -164,6 +164,52 @@ def test_joint_recheck_gap_doubles_until_a_search_wins(tmp_path, builtin_tool, v
     assert summ["joint_checks"] == {"run": len(expected), "kept": int(win_at is not None)}
 
 
+@pytest.mark.parametrize("rise,clean,expected", [(3.0, 1e-2, [20]), (0.0, 1e-2, []), (3.0, 1e-4, [])])
+def test_a_cost_rise_on_a_clean_video_searches_the_jaws(tmp_path, builtin_tool, video, monkeypatch, rise, clean,
+                                                         expected):
+    """A fit costing 3x the recent ones (a frame whose mask is dilated) runs the wrist / jaw search with
+    the jaw scan, on a clean video only (recent costs under clean_cost; the cones cost 7e-4 on this
+    video), never with joint_rise 0."""
+    import scipy.ndimage as ndi
+
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, scans = [], []
+
+    def mask(i):
+        now.append(i)
+        m = ms[i]
+        return ndi.binary_dilation(m, iterations=3) if i == 20 else m
+
+    def scan(renderer, model, camera, m, win, T, q, ccfg):
+        scans.append(now[-1])
+        return None
+
+    motion, qv = trk._motion, []
+
+    def spy(vel, q_velocity):
+        qv.append(q_velocity)
+        return motion(vel, q_velocity)
+
+    monkeypatch.setattr(trk, "jaw_scan", scan)
+    monkeypatch.setattr(trk, "_motion", spy)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise=rise, jaw_scan=True, clean_cost=clean)
+    summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 24), mask, tmp_path / "k.csv", cfg,
+                            initial=(gt.T_camera_shaft[0], gt.q[0]))
+    assert scans == expected
+    assert summ["joint_checks"]["run"] == len(expected)
+    # the joints' velocity predicts their start on the clean video only
+    assert (cfg.q_velocity in qv) == (clean > 1e-3) and set(qv) <= {0.0, cfg.q_velocity}
+
+
 @pytest.mark.parametrize("grace,expected", [(1, [8]), (0, [7])])
 def test_a_suspect_fit_after_a_one_frame_mask_gap_waits_for_the_next_frame(tmp_path, builtin_tool, video,
                                                                            monkeypatch, grace, expected):
@@ -314,6 +360,52 @@ def test_jumps_measures_shaft_joint_and_tip_motion(builtin_tool):
     shift[1, 3] = 0.011
     assert trk._jumps(builtin_tool, a, moved(shift), cfg)
     assert not trk._jumps(builtin_tool, a, moved(shift), trk.TrackConfig(jump_deg=0.0))
+
+
+def test_joints_start_from_their_constant_velocity_prediction(builtin_tool, video, monkeypatch):
+    import surgipose.track as trk
+    from surgipose.crop import make_views
+    from surgipose.joints import q_dvrk_to_model, q_model_to_dvrk
+    from surgipose.masks import MaskSource
+    from surgipose.refine import RefineError
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    cfg = trk.TrackConfig(q_velocity=0.8)
+    T1, T0 = gt.T_camera_shaft[5], gt.T_camera_shaft[4]
+    q1, q0 = q_dvrk_to_model([0.3, 0.2, 0.4]), q_dvrk_to_model([0.2, 0.25, 0.3])
+    vel = (T1, T0, q1, q0)
+    step, qstep = trk._motion(vel, 0.8)
+    np.testing.assert_allclose(step, T1[:3, 3] - T0[:3, 3])
+    np.testing.assert_allclose(qstep, 0.8 * (q1 - q0))
+    assert trk._motion(vel, 0.0)[1] is None
+    assert trk._motion(None, 0.8)[1] is None
+    lim = builtin_tool.spec.limits
+    np.testing.assert_allclose(trk._stepped((T1, q1), qstep, lim)[1], q1 + qstep, atol=1e-12)
+    far = trk._stepped((T1, q1), np.array([0.0, 3.0, 3.0]), lim)[1]    # past the yaw limit: projected onto it
+    assert lim.contains(far) and q_model_to_dvrk(far)[1] == pytest.approx(lim.yaw[1])
+    # the frame's LM starts there (and the translation moved by the step)
+    starts = []
+
+    def lm(renderer, model, K, obs, T, q, c=None, terms=True):
+        starts.append((np.asarray(T, float), np.asarray(q, float)))
+        raise RefineError("stop here")
+
+    monkeypatch.setattr(trk, "refine_lm", lm)
+    m = ms[6]
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    views = make_views(cam, m, None, cfg.crop_size, cfg.full_size)
+    for predict in (True, False):          # predicted on a clean video only (the tracker's predict_q)
+        out = trk._one(r, builtin_tool, cam, m, None, (T1, q1), vel, cfg, no_coarse=True, views=views,
+                       predict_q=predict)
+        assert out[0] == "lost"
+        np.testing.assert_allclose(starts[-1][1], q1 + 0.8 * (q1 - q0) if predict else q1, atol=1e-12)
+        np.testing.assert_allclose(starts[-1][0][:3, 3], T1[:3, 3] + step, atol=1e-12)
+        np.testing.assert_allclose(starts[-1][0][:3, :3], T1[:3, :3], atol=1e-12)     # the rotation is not predicted
+    assert len(starts) == 2
 
 
 def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisation(tmp_path, builtin_tool, video,

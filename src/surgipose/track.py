@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .coarse import CoarseConfig, coarse_estimate, joint_recheck
+from .coarse import CoarseConfig, coarse_estimate, jaw_scan, joint_recheck
 from .crop import distal_window, make_observation, make_views
 from .geometry import rotation_angle
 from .joints import q_model_to_dvrk, roll_twin
@@ -53,6 +53,12 @@ class TrackConfig:
     joint_recheck_max: int = 80        # ... each search the track survives doubles that gap, up to this (a
                                        # re-initialisation or a search that wins resets it)
     joint_gain: float = 0.9            # ... whose answer is kept when its cost is below joint_gain x the track's
+    joint_rise: float = 3.0            # on a clean video, a tracked fit costing more than this x the recent tracked
+    joint_rise_gap: int = 10           # frames' median cost also runs that search, at most every joint_rise_gap frames
+    jaw_scan: bool = True              # ... and on a clean video the search also scans each jaw alone (coarse.jaw_scan;
+                                       # with the exact mesh in "exact" mode)
+    clean_cost: float = 5e-4           # clean video: the recent tracked frames' median cost is under this (exact masks
+                                       # cost 3e-5 - 2e-4 through the mesh; a noisy mask's jaw is too weak a cue)
     twin_frames: int = 10              # after a re-initialisation the 180-degree roll twin is tracked beside it
                                        # for this many frames and the lower summed cost wins (0: off); those rows
                                        # are written when it is decided
@@ -94,6 +100,8 @@ class TrackConfig:
     jump_joint_deg: float = 30.0       # than this, a joint (dVRK values) by more than this or the tip by more than
     jump_mm: float = 10.0              # this, and fits worse than a suspect frame, is "lost" (the next frame starts
                                        # from the track again): one bad mask is likelier than that jump (jump_deg 0: off)
+    q_velocity: float = 0.8            # on a clean video (clean_cost) the joints' constant-velocity prediction, this x their
+                                       # last frame-to-frame step (a hidden jaw keeps moving; noisy fits' steps are noise)
     min_mask_px: int = 30
     fill_holes: float = 0.01           # enclosed mask holes up to this fraction of its area are filled (0: off)
     use_rgb: bool = True
@@ -230,6 +238,12 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             else:
                 allow = idx - last_coarse >= recheck_gap
                 jc = cfg.joint_recheck_every > 0 and idx - last_joint >= joint_gap
+                # a clean video (its fits cost under recent_floor): a fit costing far more than the recent
+                # ones is searched for a stuck joint, the jaws scanned one by one (too weak a cue on noisy masks)
+                clean = bool(recent) and float(np.median(recent)) < cfg.clean_cost
+                rise = (cfg.joint_rise * float(np.median(recent)) if cfg.joint_rise > 0 and clean
+                        and idx - last_joint >= cfg.joint_rise_gap else None)
+                checks0 = stage.get("n_joint_checks", 0)
                 kept0 = stage.get("n_joint_kept", 0)
                 consecutive = prev is not None and prev_ok == idx - 1
                 usual = max(float(np.median(recent)), cfg.recent_floor) if recent else None
@@ -245,13 +259,14 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
                     alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None,
-                    views=fv)
+                    views=fv, rise_cost=rise, jaws=clean and cfg.jaw_scan, predict_q=clean)
                 suspect = _suspect(cfg, usual)
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
                     # explains the frame better (the free fit wandered along a near tie)
                     h = _one(renderer, model, camera, m, img, prev, vel, held, False, stage,
-                             False, fine, mode, search if consecutive else None, None, no_coarse=True, views=fv)
+                             False, fine, mode, search if consecutive else None, None, no_coarse=True, views=fv,
+                             predict_q=clean)
                     if h[0] == "tracked" and h[3] < loss:
                         status, T, q, loss, iou, nit, search_new = *h[:5], nit + h[5], h[7]
                 # one suspect frame after a good one (a bad mask, most often) is reported as it is and
@@ -264,7 +279,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     search = search_new
                 if status == "tracked" and not glitch:
                     recent = (recent + [loss])[-15:]
-                if jc or ran:
+                if jc or ran or stage.get("n_joint_checks", 0) > checks0:
                     last_joint = idx
                     joint_gap = (cfg.joint_recheck_every if ran or stage.get("n_joint_kept", 0) > kept0
                                  else min(2 * joint_gap, max(cfg.joint_recheck_max, cfg.joint_recheck_every)))
@@ -276,7 +291,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                                    else cfg.recheck_every)
                 # constant velocity only between consecutive tracked frames (never across a gap or a
                 # re-initialisation, where the difference is a jump, not motion)
-                vel = (T, prev[0]) if (status == "tracked" and not glitch and prev is not None
+                vel = (T, prev[0], q, prev[1]) if (status == "tracked" and not glitch and prev is not None
                                        and prev_ok == idx - 1) else None
                 if T is not None and status != "lost" and not glitch:
                     prev = (T, q)
@@ -286,12 +301,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     # where the coarse estimator was tried and the track stood)
                     tw = _one(renderer, model, camera, m, img, twin["prev"],
                               twin["vel"] if not twin["gap"] else None, cfg_f, False, stage, False, fine, mode,
-                              twin["search"] if not twin["gap"] else None, None, no_coarse=True, views=fv)
+                              twin["search"] if not twin["gap"] else None, None, no_coarse=True, views=fv,
+                              predict_q=clean)
                     twin["gap"] = False
                     if tw[0] != "tracked":
                         twin = None              # the twin does not even track: the track stands
                     else:
-                        twin["vel"] = (tw[1], twin["prev"][0])
+                        twin["vel"] = (tw[1], twin["prev"][0], tw[2], twin["prev"][1])
                         twin["prev"], twin["search"] = (tw[1], tw[2]), tw[7]
                         twin["cost"] += tw[3]
                         twin["main"] += loss
@@ -368,7 +384,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
-         suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None):
+         suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None, rise_cost: float | None = None,
+         jaws: bool = False, predict_q: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -384,7 +401,10 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ``jump_guard``: ``prev`` is the previous frame's state, so a re-initialisation that jumps far from it
     (``TrackConfig.jump_deg`` ...) and fits worse than a suspect frame is "lost".
     ``views``: this frame's crops (:func:`surgipose.crop.make_views` of ``mask``, no colour), made once by
-    the caller; None: made here."""
+    the caller; None: made here.
+    ``rise_cost``: a tracked fit costing more than this also runs the wrist / jaw search (as ``joint_check``);
+    ``jaws``: that search also scans each jaw alone (:func:`surgipose.coarse.jaw_scan`).
+    ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``)."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -397,7 +417,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     tracked = None
     search_out = None
     if prev is not None:
-        step = np.zeros(3) if vel is None else vel[0][:3, 3] - vel[1][:3, 3]   # constant-velocity prediction
+        step, qstep = _motion(vel, cfg.q_velocity if predict_q else 0.0)       # constant-velocity prediction
         try:
             if views is None:
                 tc = time.perf_counter()
@@ -406,9 +426,13 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             Ks, obs, wins = views
             to = time.perf_counter()
 
-            def fit(start, step, start_search):
-                """This frame's fit from the state ``start`` moved by ``step`` (``start_search``: the search
-                model's own fit there, exact mode) -> (est or None, this frame's search state)."""
+            def fit(start, step, start_search, qstep=None):
+                """This frame's fit from the state ``start`` moved by ``step`` and its joints by ``qstep``
+                (:func:`_motion`; ``start_search``: the search model's own fit there, exact mode, its
+                joints moved alike) -> (est or None, this frame's search state)."""
+                start = _stepped(start, qstep, model.spec.limits)
+                if start_search is not None:
+                    start_search = _stepped(start_search, qstep, model.spec.limits)
                 T_pred = start[0].copy()
                 T_pred[:3, 3] += step
                 if mode == "exact":
@@ -429,7 +453,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     e = finish(e[0], e[1], e[4])
                 return e, None
 
-            est, search_out = fit(prev, step, search)
+            est, search_out = fit(prev, step, search, qstep)
             if alt is not None and cfg.method == "lm":
                 # the frame before was suspect: also start from the last good state before it, which a
                 # mask that fooled that fit (a wrong jaw, most often) has not moved
@@ -442,12 +466,28 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             add("optimise", to)
             if est is not None and est[3] >= cfg.min_iou:
                 tracked = ("tracked", *est)
-                if joint_check and cfg.method == "lm":
+                if (joint_check or (rise_cost is not None and tracked[3] > rise_cost)) and cfg.method == "lm":
                     tj = time.perf_counter()
                     b = joint_recheck(renderer, model, camera, mask, wins[-1], Ks, obs, tracked[1], tracked[2],
                                       cfg.coarse)
                     if b is not None and fine is not None:
                         b = finish(b[0], b[1], 0)
+                    if jaws:
+                        exact = mode == "exact"
+                        qs = jaw_scan(fine if exact else renderer, model, camera, mask, wins[-1], tracked[1],
+                                      tracked[2], cfg.coarse)
+                        b2 = None
+                        if qs is not None and exact:
+                            b2 = finish(tracked[1], qs, 0)
+                        elif qs is not None:
+                            r = refine_lm(renderer, model, Ks, obs, torch.tensor(tracked[1]), torch.tensor(qs), cfg.lm)
+                            if r.ok[0]:
+                                b2 = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(),
+                                      float(r.loss[0]), float(r.terms["hard_iou"][0]), 0)
+                                if fine is not None:
+                                    b2 = finish(b2[0], b2[1], 0)
+                        if b2 is not None and (b is None or b2[2] < b[2]):
+                            b = b2
                     add("joint_check", tj)
                     stage["n_joint_checks"] = stage.get("n_joint_checks", 0) + 1
                     if b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou:
@@ -512,13 +552,29 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
 
 
+def _motion(vel, q_velocity: float):
+    """The constant-velocity prediction from ``vel`` (T now, T before, q now, q before; or None) ->
+    (step (3,): the shaft origin's last step, qstep (3,) or None: ``q_velocity`` x the joints' last
+    step; 0: None).  The rotation is not predicted: its start is the last frame's (a predicted turn,
+    0.8 x the last, lost 0.02 of the noisy-mask frames within 5 mm / 5 deg on the 60-frame videos)."""
+    if vel is None:
+        return np.zeros(3), None
+    qstep = q_velocity * (np.asarray(vel[2]) - np.asarray(vel[3])) if q_velocity > 0 else None
+    return vel[0][:3, 3] - vel[1][:3, 3], qstep
+
+
+def _stepped(state, qstep, limits):
+    """The state (T, q) with its joints moved by ``qstep`` onto the coupled limits (None: as it is)."""
+    return state if qstep is None else (state[0], limits.project(np.asarray(state[1]) + qstep))
+
+
 def _backfill(renderer, model, camera, back, pending, last, vel, cfg: TrackConfig, stage, fine, mode, cfg_f):
     """Fit the frames ``back`` [(row index in ``pending``, frame, mask), ...] (a re-initialisation and
     the frames tracked after it; the last is this frame, whose state is ``last``) again in reverse, each
     from the state fitted after it, and replace the pose of each held row where that fit costs at most
     ``cfg.backfill_tie`` x the row's own.  Stops where the backward track does not track."""
     state, nxt = last, back[-1][1]
-    bvel = (vel[1], vel[0]) if vel is not None else None     # the forward step, reversed
+    bvel = (vel[1], vel[0], *vel[2:][::-1]) if vel is not None else None     # the forward step, reversed
     for k, idx, m in reversed(back[:-1]):
         res = _one(renderer, model, camera, m, None, state, bvel if idx == nxt - 1 else None, cfg_f, False, stage,
                    False, fine, mode, None, None, no_coarse=True)
@@ -527,7 +583,7 @@ def _backfill(renderer, model, camera, back, pending, last, vel, cfg: TrackConfi
         if res[3] <= cfg.backfill_tie * float(pending[k]["loss"]):
             _replace_row(model, pending[k], *res[1:5])
             stage["n_backfilled"] = stage.get("n_backfilled", 0) + 1
-        bvel = (res[1], state[0]) if idx == nxt - 1 else None
+        bvel = (res[1], state[0], res[2], state[1]) if idx == nxt - 1 else None
         state, nxt = (res[1], res[2]), idx
 
 
