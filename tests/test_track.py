@@ -399,13 +399,17 @@ def test_joints_start_from_their_constant_velocity_prediction(builtin_tool, vide
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
     views = make_views(cam, m, None, cfg.crop_size, cfg.full_size)
     for predict in (True, False):          # predicted on a clean video only (the tracker's predict_q)
+        starts.clear()
         out = trk._one(r, builtin_tool, cam, m, None, (T1, q1), vel, cfg, no_coarse=True, views=views,
                        predict_q=predict)
         assert out[0] == "lost"
-        np.testing.assert_allclose(starts[-1][1], q1 + 0.8 * (q1 - q0) if predict else q1, atol=1e-12)
-        np.testing.assert_allclose(starts[-1][0][:3, 3], T1[:3, 3] + step, atol=1e-12)
-        np.testing.assert_allclose(starts[-1][0][:3, :3], T1[:3, :3], atol=1e-12)     # the rotation is not predicted
-    assert len(starts) == 2
+        # a failed (or suspect) fit from the prediction is fitted again from the joints held
+        expect = [q1 + 0.8 * (q1 - q0), q1] if predict else [q1]
+        assert len(starts) == len(expect)
+        for (T, q), qe in zip(starts, expect):
+            np.testing.assert_allclose(q, qe, atol=1e-12)
+            np.testing.assert_allclose(T[:3, 3], T1[:3, 3] + step, atol=1e-12)
+            np.testing.assert_allclose(T[:3, :3], T1[:3, :3], atol=1e-12)     # the rotation is not predicted
 
 
 def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisation(tmp_path, builtin_tool, video,

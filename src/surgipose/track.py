@@ -453,7 +453,21 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     e = finish(e[0], e[1], e[4])
                 return e, None
 
-            est, search_out = fit(prev, step, search, qstep)
+            try:
+                est, search_out = fit(prev, step, search, qstep)
+            except (RefineError, ValueError):
+                if qstep is None:
+                    raise
+                est = search_out = None
+            if qstep is not None and (est is None or est[2] > _suspect(cfg, usual_cost)):
+                # a suspect fit from the joints' prediction (a jaw that stopped or turned back): also
+                # from the joints held, and the lower cost wins
+                try:
+                    est0, so0 = fit(prev, step, search)
+                except (RefineError, ValueError):
+                    est0 = None
+                if est0 is not None and (est is None or est0[2] < est[2]):
+                    est, search_out = est0, so0
             if alt is not None and cfg.method == "lm":
                 # the frame before was suspect: also start from the last good state before it, which a
                 # mask that fooled that fit (a wrong jaw, most often) has not moved
