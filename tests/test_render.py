@@ -321,31 +321,6 @@ def test_lm_joint_prior_holds_joints(tool):
     assert torch.equal(bare.loss, free.loss) and np.array_equal(bare.history, free.history)
 
 
-def test_lm_abandons_a_start_that_stays_above_the_bound(tool):
-    """LMConfig.abandon_cost: an LM whose cost is still above it after abandon_after iterations stops
-    there ("abandoned"), with the same states as the full LM up to that iteration; one that gets under
-    it (or no bound) runs on."""
-    from dataclasses import replace
-
-    from surgipose.crop import make_views
-    from surgipose.refine import LMConfig, refine_lm
-
-    cam, Tgt, qgt = _scene(tool)
-    mask = mesh_mask(tool, Tgt, qgt, cam.K, cam.height, cam.width, max_faces=None)
-    Ks, obs, _ = make_views(cam, mask, None, 128, 96)
-    q0 = qgt + np.array([0.0, 0.25, -0.25])
-    r = tool_renderer(tool)
-    lm = LMConfig(max_iters=10)
-    full = refine_lm(r, tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), lm)
-    h = full.history[:, 0]
-    assert full.reason[0] != "abandoned" and len(h) > 5
-    cut = refine_lm(r, tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), replace(lm, abandon_cost=0.5 * h[-1]))
-    assert cut.reason[0] == "abandoned" and int(cut.iterations[0]) == lm.abandon_after
-    np.testing.assert_array_equal(cut.history[:, 0], h[: lm.abandon_after + 1])
-    above = refine_lm(r, tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), replace(lm, abandon_cost=2.0 * h[0]))
-    assert above.reason[0] != "abandoned" and np.array_equal(above.history, full.history)
-
-
 def test_lm_rotation_prior_holds_the_rotation(tool):
     """LMConfig.w_prior_rot pulls the shaft rotation toward the start's: none lets the image turn a
     start 0.06 rad off back to the truth, a huge weight keeps it, a middling one lands in between and

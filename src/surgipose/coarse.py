@@ -60,8 +60,6 @@ class CoarseConfig:
                                        # grid's point nearest an open jaw can rank 7th-11th of 197 even at the true shaft pose)
     fine_joint_keep: int = 3           # ... and after the exact renderer's search at the winner (15 LM iterations each)
     good_cost: float = 0.003           # a refined candidate this good ends the search early
-    abandon_factor: float = 0.0        # a candidate's LM gives up when after 4 iterations it still costs more than
-                                       # this x the best cost found so far at that step (0: never)
     retry_cost: float = 0.006          # a winner costing more than this is searched again with the mask's shaft line
     retry_turns_deg: tuple = (30.0, -30.0, 90.0)   # turned by these angles (in order, until one
                                        # costs under good_cost; the lowest cost wins): a tool clipped by the image
@@ -367,9 +365,8 @@ def _coarse_once(renderer, model, camera, mask, image, cfg: CoarseConfig, fine, 
         else:
             cands = [(Ts[i], qs[i]) for i in _diverse(Ts, np.argsort(scores), cfg.top_k)]
         # Levenberg-Marquardt on the distinct best at full resolution, in order, until one fits well
-        ab = cfg.abandon_factor
         for T, q in cands:
-            b = _polish(renderer, model, Ks, views, [(T, q)], lm, min((x[2] for x in refined), default=math.inf), ab)
+            b = _polish(renderer, model, Ks, views, [(T, q)], lm)
             if b is not None:
                 refined.append(b)
                 if b[2] < cfg.good_cost:
@@ -384,7 +381,7 @@ def _coarse_once(renderer, model, camera, mask, image, cfg: CoarseConfig, fine, 
         obs_j, K_j, _ = make_observation(camera, mask, img_s, win, cfg.joint_size, dtype)
         for T, q, _, _ in refined[: cfg.joint_search_k]:
             cand = _joint_search(renderer, model, K_j, obs_j, T, q, cfg, sw) + [roll_twin(T, q)]
-            b = _polish(renderer, model, Ks, views, cand, lm, best[2], ab)
+            b = _polish(renderer, model, Ks, views, cand, lm)
             if b is not None:
                 finalists.append(b)
                 if b[2] < best[2]:
@@ -403,32 +400,26 @@ def _coarse_once(renderer, model, camera, mask, image, cfg: CoarseConfig, fine, 
                     break
                 if all(_distinct(b[0], b[1], T, q) for T, q in cands):
                     cands.append(b[:2])
-        b = _polish(fine, model, Ks, views, cands, LMConfig(max_iters=cfg.fine_lm_iters), abandon=cfg.abandon_factor)
+        b = _polish(fine, model, Ks, views, cands, LMConfig(max_iters=cfg.fine_lm_iters))
         if b is not None:
             best = b
         if cfg.mode != "paper":      # the wrist / jaw grid again, scored by the exact model
             T, q = best[:2]
             cand = _joint_search(fine, model, K_j, obs_j, T, q, cfg, sw, cfg.fine_joint_keep) + [roll_twin(T, q)]
-            b = _polish(fine, model, Ks, views, cand, LMConfig(max_iters=cfg.fine_lm_iters),
-                        best[2] if b is not None else math.inf, cfg.abandon_factor)
+            b = _polish(fine, model, Ks, views, cand, LMConfig(max_iters=cfg.fine_lm_iters))
             if b is not None and b[2] < best[2]:
                 best = b
     Tb, qb, cost, iou = best
     return CoarseResult(Tb, qb, float(cost), float(iou), len(Ts), time.perf_counter() - t0, win)
 
 
-def _polish(renderer, model, Ks, views, cands, lm: LMConfig, bound: float = math.inf, abandon: float = 0.0):
-    """Levenberg-Marquardt from each (T, q); the lowest cost -> (T, q, cost, hard IoU) or None.
-    ``abandon`` > 0: an LM that still costs more than ``abandon`` x the lowest cost so far (this
-    call's, or ``bound``: a cost of the same renderer found before) after ``lm.abandon_after``
-    iterations gives up."""
+def _polish(renderer, model, Ks, views, cands, lm: LMConfig):
+    """Levenberg-Marquardt from each (T, q); the lowest cost -> (T, q, cost, hard IoU) or None."""
     best = None
     for T, q in cands:
-        ref = min(bound, best[2]) if best is not None else bound
-        lm_c = replace(lm, abandon_cost=abandon * ref) if abandon > 0 and math.isfinite(ref) else lm
         try:
             r = refine_lm(renderer, model, Ks, views, torch.as_tensor(T, dtype=torch.float64),
-                          torch.as_tensor(q, dtype=torch.float64), lm_c)
+                          torch.as_tensor(q, dtype=torch.float64), lm)
         except ValueError:
             continue
         if not r.ok[0]:
@@ -536,10 +527,10 @@ def jaw_scan(renderer, model, camera: Camera, mask: np.ndarray, window, T, q, cf
     w = replace(cfg.weights, rgb=0.0, silhouette=0.0)
     vals = np.radians(np.arange(-90.0, 90.0 + 1e-9, cfg.scan_step_deg))
     n = len(vals)
-    cand = np.repeat(q[None], 2 * n + 1, 0)       # q itself last
+    cand = np.repeat(q[None], 2 * n, 0)
     cand[:n, 1] = vals                            # jaw_1 alone
-    cand[n:2 * n, 2] = vals                       # jaw_2 alone
-    cand = cand[model.spec.limits.contains(cand)]
+    cand[n:, 2] = vals                            # jaw_2 alone
+    cand = np.concatenate([cand[model.spec.limits.contains(cand)], q[None]])     # q itself last
     sc = score(renderer, obs, K, torch.tensor(np.broadcast_to(T, (len(cand), 4, 4)), dtype=torch.float32),
                torch.tensor(cand, dtype=torch.float32), w)
     i = int(torch.argmin(sc))

@@ -62,7 +62,7 @@ class RefineResult:
     terms: dict                       # final per-term losses (B,)
     history: np.ndarray               # (iters, B)
     iterations: np.ndarray            # (B,) iterations used
-    reason: list                      # per hypothesis: converged | max_iters | abandoned | failed:<why>
+    reason: list                      # per hypothesis: converged | max_iters | failed:<why>
     ok: np.ndarray                    # (B,) bool
 
     def best(self) -> int:
@@ -246,8 +246,6 @@ class LMConfig:
     # (None: down to the dVRK limit, -20 deg)
     jaw_min: float | None = 0.0
     steps: tuple = (5e-4, 2e-5, 4e-5, 1e-3)     # FD steps: rotation rad, lateral m, depth m, joints rad
-    abandon_cost: float = math.inf    # give up ("abandoned") when the cost is still above this after
-    abandon_after: int = 4            # ... this many iterations (a start that cannot beat a better one found already)
     w_sil: float = 1.0
     w_rgb: float = 0.0
     w_parts: float = 0.5
@@ -450,9 +448,6 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 break
             if rel < cfg.tol:
                 reason = "converged"
-                break
-            if it >= cfg.abandon_after and cost > cfg.abandon_cost:
-                reason = "abandoned"
                 break
         # silhouette terms and the hard IoU of the last crop at the final state, from its render
         terms = {}
