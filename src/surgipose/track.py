@@ -238,8 +238,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             else:
                 allow = idx - last_coarse >= recheck_gap
                 jc = cfg.joint_recheck_every > 0 and idx - last_joint >= joint_gap
-                # a clean video (its fits cost under recent_floor): a fit costing far more than the recent
-                # ones is searched for a stuck joint, the jaws scanned one by one (too weak a cue on noisy masks)
+                # a clean video (its recent fits cost under clean_cost): the joints' velocity predicts their
+                # start, and a fit costing far more than the recent ones is searched for a stuck joint, the
+                # jaws scanned one by one (on noisy masks a joint's step and a jaw's cost are too weak a cue)
                 clean = bool(recent) and float(np.median(recent)) < cfg.clean_cost
                 rise = (cfg.joint_rise * float(np.median(recent)) if cfg.joint_rise > 0 and clean
                         and idx - last_joint >= cfg.joint_rise_gap else None)
