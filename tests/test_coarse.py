@@ -158,14 +158,12 @@ def test_coarse_basin_rate(setup):
     assert ok >= 0.75 * len(frames), ok          # measured: 19/20 on the bench (seed 100)
 
 
-def test_joint_scan_finds_a_jaw_between_the_grid_points(setup):
-    """At the true shaft pose, a jaw the 25-degree grid misses (the open jaw_2 of a random-video frame,
-    dVRK (-36.5, -36.1, 42.1) deg, whose nearest grid point ranked 7th-11th) is found by scanning each
-    joint alone from a start with that jaw closed; from the truth itself the scan moves at most a step."""
-    from dataclasses import replace
-
-    from surgipose.coarse import CoarseConfig, _joint_scan, score
-    from surgipose.crop import make_observation, make_views
+def _open_jaw_frame(setup):
+    """A random-video frame's shaft pose with an open jaw_2 (dVRK (-36.5, -36.1, 42.1) deg), its cone
+    silhouette as the mask, the default CoarseConfig and the crop windows -> (model, renderer, camera,
+    T, q, mask, cfg, windows)."""
+    from surgipose.coarse import CoarseConfig
+    from surgipose.crop import make_views
     from surgipose.joints import q_dvrk_to_model
     from surgipose.render.base import RenderSettings
 
@@ -175,8 +173,21 @@ def test_joint_scan_finds_a_jaw_between_the_grid_points(setup):
     mask = r.render(torch_t(Tg), torch_t(qg), torch_t(cam.K), (cam.height, cam.width),
                     RenderSettings(want_rgb=False, want_parts=False, want_depth=False)).alpha[0].numpy() > 0.5
     cfg = CoarseConfig()
-    w = replace(cfg.weights, rgb=0.0)
     _, _, wins = make_views(cam, mask, None, cfg.refine_size, cfg.full_size)
+    return model, r, cam, Tg, qg, mask, cfg, wins
+
+
+def test_joint_scan_finds_a_jaw_between_the_grid_points(setup):
+    """At the true shaft pose, a jaw the 25-degree grid misses (the open jaw_2 of a random-video frame,
+    dVRK (-36.5, -36.1, 42.1) deg, whose nearest grid point ranked 7th-11th) is found by scanning each
+    joint alone from a start with that jaw closed; from the truth itself the scan moves at most a step."""
+    from dataclasses import replace
+
+    from surgipose.coarse import _joint_scan, score
+    from surgipose.crop import make_observation
+
+    model, r, cam, Tg, qg, mask, cfg, wins = _open_jaw_frame(setup)
+    w = replace(cfg.weights, rgb=0.0)
     obs, K, _ = make_observation(cam, mask, None, wins[-1], cfg.joint_size, torch_t(Tg).dtype)
     start = qg.copy()
     start[2] = qg[1]                                    # jaw_2 closed onto jaw_1: 42 deg off
@@ -194,18 +205,9 @@ def test_jaw_scan_frees_a_stuck_jaw_and_leaves_the_truth(setup):
     """jaw_scan (the tracker's search for a jaw stuck on its own local minimum): from a start with one
     jaw 30 deg off and the others right, it returns that jaw within half a scan step of the truth and
     the others as they were; from the truth it returns None (nothing scores 2 % better)."""
-    from surgipose.coarse import CoarseConfig, jaw_scan
-    from surgipose.crop import make_views
-    from surgipose.joints import q_dvrk_to_model
-    from surgipose.render.base import RenderSettings
+    from surgipose.coarse import jaw_scan
 
-    model, r, cam = setup
-    Tg, _, _ = _frames(model, cam, 1, seed=11)[0]
-    qg = q_dvrk_to_model(np.radians([-36.5, -36.1, 42.1]))
-    mask = r.render(torch_t(Tg), torch_t(qg), torch_t(cam.K), (cam.height, cam.width),
-                    RenderSettings(want_rgb=False, want_parts=False, want_depth=False)).alpha[0].numpy() > 0.5
-    cfg = CoarseConfig()
-    _, _, wins = make_views(cam, mask, None, cfg.refine_size, cfg.full_size)
+    model, r, cam, Tg, qg, mask, cfg, wins = _open_jaw_frame(setup)
     for j in (1, 2):
         start = qg.copy()
         start[j] += np.radians(30.0) if j == 1 else np.radians(-30.0)

@@ -241,14 +241,15 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 # a clean video (its recent fits cost under clean_cost): the joints' velocity predicts their
                 # start, and a fit costing far more than the recent ones is searched for a stuck joint, the
                 # jaws scanned one by one (on noisy masks a joint's step and a jaw's cost are too weak a cue)
-                clean = bool(recent) and float(np.median(recent)) < cfg.clean_cost
-                rise = (cfg.joint_rise * float(np.median(recent)) if cfg.joint_rise > 0 and clean
+                med = float(np.median(recent)) if recent else None      # what this video's fits cost
+                clean = med is not None and med < cfg.clean_cost
+                rise = (cfg.joint_rise * med if cfg.joint_rise > 0 and clean
                         and idx - last_joint >= cfg.joint_rise_gap else None)
                 checks0 = stage.get("n_joint_checks", 0)
                 kept0 = stage.get("n_joint_kept", 0)
                 consecutive = prev is not None and prev_ok == idx - 1
-                usual = max(float(np.median(recent)), cfg.recent_floor) if recent else None
-                held = (_held(cfg, float(np.median(recent)) / max(idx - prev_ok, 1))
+                usual = max(med, cfg.recent_floor) if recent else None
+                held = (_held(cfg, med / max(idx - prev_ok, 1))
                         if recent and prev_ok is not None else cfg)
                 waiting = idx - last_init <= cfg.rot_prior_after       # the priors wait after a fresh start
                 cfg_f = cfg if waiting else held
@@ -491,16 +492,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                         exact = mode == "exact"
                         qs = jaw_scan(fine if exact else renderer, model, camera, mask, wins[-1], tracked[1],
                                       tracked[2], cfg.coarse)
-                        b2 = None
-                        if qs is not None and exact:
-                            b2 = finish(tracked[1], qs, 0)
-                        elif qs is not None:
-                            r = refine_lm(renderer, model, Ks, obs, torch.tensor(tracked[1]), torch.tensor(qs), cfg.lm)
-                            if r.ok[0]:
-                                b2 = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(),
-                                      float(r.loss[0]), float(r.terms["hard_iou"][0]), 0)
-                                if fine is not None:
-                                    b2 = finish(b2[0], b2[1], 0)
+                        b2 = None              # refined as the frame is ("exact": the mesh LM alone)
+                        if qs is not None:
+                            b2 = finish(tracked[1], qs, 0) if exact else fit((tracked[1], qs), np.zeros(3), None)[0]
                         if b2 is not None and (b is None or b2[2] < b[2]):
                             b = b2
                     add("joint_check", tj)
@@ -589,7 +583,7 @@ def _backfill(renderer, model, camera, back, pending, last, vel, cfg: TrackConfi
     from the state fitted after it, and replace the pose of each held row where that fit costs at most
     ``cfg.backfill_tie`` x the row's own.  Stops where the backward track does not track."""
     state, nxt = last, back[-1][1]
-    bvel = (vel[1], vel[0], *vel[2:][::-1]) if vel is not None else None     # the forward step, reversed
+    bvel = (vel[1], vel[0], vel[3], vel[2]) if vel is not None else None     # the forward step, reversed
     for k, idx, m in reversed(back[:-1]):
         res = _one(renderer, model, camera, m, None, state, bvel if idx == nxt - 1 else None, cfg_f, False, stage,
                    False, fine, mode, None, None, no_coarse=True)
