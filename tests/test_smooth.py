@@ -323,3 +323,34 @@ def test_information_sd_is_the_spread_of_the_states_that_covariance_draws(builti
     assert abs(big[0] / sd[0] - 1.0) < 0.5            # the pitch still held
     assert np.isnan(information_sd(builtin_tool, T, q, H, np.nan)).all()
     assert np.isnan(information_sd(builtin_tool, T, q, np.zeros((9, 9)), cost)).all()
+
+
+def test_information_smoothing_survives_directions_no_frame_shows(builtin_tool):
+    """Frames whose view hides both jaws (no information at all in two directions, as a noisy track of
+    a closed jaw pair seen edge-on gives): the system must stay solvable. Its ridge was relative to
+    those directions' own (zero) information, 1e-21: singular to machine precision, so the jaws came
+    back up to 80 deg off (or NaN, and a crash converting the rotations, on a real track).  Now the
+    unseen yaw follows the constant-velocity prior within its inputs' range, every row finite."""
+    import warnings
+
+    n = 60
+    t = np.arange(n) / 30.0
+    H = np.tile(np.diag([5e3, 1.7e4, 2e3, 1.7e7, 5e6, 2e5, 40.0, 0.0, 0.0]), (n, 1, 1))   # jaw_1, jaw_2: nothing
+    st = np.array(["reinitialised"] + ["tracked"] * (n - 1), dtype=object)
+    for seed in (0, 1):
+        rng = np.random.default_rng(seed)
+        T = np.tile(np.eye(4), (n, 1, 1))
+        T[:, :3, :3] = Rotation.from_rotvec(np.stack([0.9 + 0.3 * t, 0.2 * t, 0.5 + 0.1 * t], 1)
+                                            + rng.normal(0, 0.02, (n, 3))).as_matrix()
+        T[:, :3, 3] = np.stack([0.01 * t, -0.005 * t, 0.09 + 0.01 * t], 1) + rng.normal(0, 1e-3, (n, 3))
+        q = q_dvrk_to_model(np.stack([0.3 * t, 0.2 - 0.1 * t, 0.4 + 0.0 * t], 1) + rng.normal(0, 0.1, (n, 3)))
+        tab = KinematicsTable.from_states(builtin_tool, np.arange(n), t, T, q, {"status": st})
+        med = smooth_table(tab, builtin_tool, SmoothConfig(5, method="median"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")               # no "matrix is exactly singular"
+            s = smooth_table(tab, builtin_tool, SmoothConfig(5, method="information"),
+                             information=(H, rng.uniform(0.01, 0.03, n)))
+        assert np.isfinite(s.T_camera_shaft).all() and np.isfinite(s.q).all()
+        yaw, yaw_m = s.dvrk[:, 1], med.dvrk[:, 1]
+        assert yaw.min() > yaw_m.min() - 0.05 and yaw.max() < yaw_m.max() + 0.05
+        assert np.abs(yaw - yaw_m).max() < 0.3

@@ -322,8 +322,11 @@ def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost)
     k = cfg.information_scale / max(float(np.median(cost[idx])), 1e-12)
     Hk = k * H[idx]
     # a direction no frame shows (the prior alone leaves it a free straight line) stays put: a ridge far
-    # below each direction's typical information
-    Hk = Hk + np.diag(1e-9 * np.maximum(np.median(np.einsum("kii->ki", Hk), axis=0), 1e-12))
+    # below each direction's typical information, and at least 1e-12 of the best-seen direction's (the
+    # jaws that a whole segment's view hides carry no information at all: without that floor the system
+    # is singular to machine precision)
+    typical = np.median(np.einsum("kii->ki", Hk), axis=0)
+    Hk = Hk + np.diag(1e-9 * np.maximum(typical, max(1e-3 * float(typical.max()), 1e-12)))
     m = len(idx)
     # the block-banded normal matrix: data blocks (full 9x9) + the prior's diagonal blocks c_a c_b W^2
     ca = np.array([1.0, -2.0, 1.0])
@@ -351,6 +354,8 @@ def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost)
         for j, kk in enumerate((a, c_, n_)):
             np.add.at(b, kk, ca[j] * r)
         dx = -spsolve(A, b.ravel()).reshape(m, 9)
+        if not np.isfinite(dx).all():       # a system the ridge could not save: the rows stay as they are
+            return
         Tc[:, :3, :3] = rotvec_to_matrix(dx[:, :3]) @ Tc[:, :3, :3]
         Tc[:, :3, 3] += dx[:, 3:6]
         qc = qc + dx[:, 6:]
