@@ -210,6 +210,72 @@ def test_a_cost_rise_on_a_clean_video_searches_the_jaws(tmp_path, builtin_tool, 
     assert (cfg.q_velocity in qv) == (clean > 1e-3) and set(qv) <= {0.0, cfg.q_velocity}
 
 
+@pytest.mark.parametrize("radius,rise,defer,expected", [(4, 1.5, True, [20]), (7, 1.5, True, []), (4, 0.0, True, []),
+                                                         (4, 1.5, False, [20])])
+def test_a_smaller_cost_rise_on_a_noisy_video_searches_and_the_next_frame_decides(
+        tmp_path, builtin_tool, video, monkeypatch, radius, rise, defer, expected):
+    """On a noisy video (recent costs above clean_cost; the cones cost 7e-4 here) a fit costing 1.5x - 2x
+    the recent median (a 4-px blob at the tip: 1.6x) runs the wrist / jaw search, jaw scan included; a
+    frame costing more (a 7-px blob: 4.4x, a bad mask) is left to the suspect rule.  The search's
+    winning answer is not that frame's fit but the next frame's second start (``alt``, kept where it fits
+    that frame 10 % better than the track, ``joint_gain``); with
+    ``joint_rise_defer`` off it replaces the frame's fit, as on a clean video."""
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, checks, scans, alts = [], [], [], {}
+
+    def mask(i):
+        now.append(i)
+        m = ms[i]
+        if i != 20:
+            return m
+        ys, xs = np.nonzero(m)
+        k = int(np.argmax(xs))
+        yy, xx = np.mgrid[: m.shape[0], : m.shape[1]]
+        return m | ((yy - ys[k]) ** 2 + (xx - xs[k]) ** 2 <= radius ** 2)
+
+    won = {}
+
+    def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
+        checks.append(now[-1])
+        won["state"] = (T, q + np.array([0.0, 0.2, 0.0]))
+        return (*won["state"], 0.0, 1.0)          # a "win": cost 0
+
+    one = trk._one
+
+    def spy(*a, **k):
+        if k.get("alt") is not None:
+            alts[now[-1]] = (*k["alt"], k.get("alt_gain", 1.0))
+        return one(*a, **k)
+
+    monkeypatch.setattr(trk, "joint_recheck", recheck)
+    monkeypatch.setattr(trk, "jaw_scan", lambda *a: scans.append(now[-1]) and None)
+    monkeypatch.setattr(trk, "_one", spy)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_noisy=rise, joint_rise_defer=defer)
+    summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 24), mask, tmp_path / "k.csv", cfg,
+                            initial=(gt.T_camera_shaft[0], gt.q[0]))
+    assert checks == expected and scans == expected
+    assert summ["joint_checks"] == {"run": len(expected), "kept": len(expected)}
+    est = read_csv(tmp_path / "k.csv")
+    if not expected:                              # (a suspect frame's next one may still start from the good
+        assert not won                            # state before it: TrackConfig.second_start)
+    elif defer:                                   # frame 20 keeps its own fit; frame 21 also starts from the answer,
+        assert est.extras["loss"][20] > 0 and list(alts) == [21]     # which must fit it 10 % better to be kept
+        np.testing.assert_array_equal(alts[21][1], won["state"][1])
+        assert alts[21][2] == cfg.joint_gain
+    else:
+        assert est.extras["loss"][20] == 0.0 and not alts
+        np.testing.assert_allclose(est.q[20], won["state"][1], atol=1e-6)
+
+
 @pytest.mark.parametrize("grace,expected", [(1, [8]), (0, [7])])
 def test_a_suspect_fit_after_a_one_frame_mask_gap_waits_for_the_next_frame(tmp_path, builtin_tool, video,
                                                                            monkeypatch, grace, expected):
@@ -929,6 +995,19 @@ def test_twin_decided_by_silhouette_and_colour_together_where_the_frames_colour_
     errs = iter([1.0, 1.06, 2.0, 1.0, 1.0, 1.06])   # 6 % lead on the two others: clipped, it does not outvote them
     monkeypatch.setattr(trk, "twin_colour_error", lambda *a: next(errs))
     assert not decide(checks + checks[:1])
+    # both cues clearly for the track on every frame (+0.2 each): after 6 of 10 frames the 4 left
+    # (at most -0.8) cannot turn the sum, and the window is decided without polishing them
+    calls = []
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: calls.append(Ks) or R(
+        {1.0: 1.0, 2.0: 2.0}[float(T[0, 0])], T))
+    monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: float(T[0, 0]))
+    ten = [(m, (f, None), main, twin, img) for f in range(10)]
+    assert not decide(ten, better=True) and calls == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
+    calls.clear()                                # a near tie: every frame is looked at
+    monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: 1.0)
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: calls.append(Ks) or R(
+        {1.0: 1.0, 2.0: 1.01}[float(T[0, 0])], T))
+    assert not decide(ten) and len(calls) == 20
 
 
 def test_twin_colour_error_fits_gain_and_offset_and_prefers_the_true_state(builtin_tool, video):

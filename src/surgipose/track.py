@@ -57,6 +57,12 @@ class TrackConfig:
     joint_rise_gap: int = 10           # frames' median cost also runs that search, at most every joint_rise_gap frames
     jaw_scan: bool = True              # ... and on a clean video the search also scans each jaw alone (coarse.jaw_scan;
                                        # with the exact mesh in "exact" mode)
+    joint_rise_noisy: float = 1.5      # on a noisy video, a tracked fit costing more than this x the recent median, but not
+    joint_rise_gap_noisy: int = 10     # suspect (a bad mask's frame: the suspect rule's), runs the same search with the jaw
+                                       # scan, at most every joint_rise_gap_noisy frames (0: off); a winning answer is not
+    joint_rise_defer: bool = True      # that frame's fit but a second start of the next frame, kept where it fits that frame
+                                       # better (one noisy frame's cost is a weak cue; False: it replaces the fit, as on a
+                                       # clean video: on a 300-frame noisy built-in video a wrong jaw then stuck, 0.96 -> 0.49)
     clean_cost: float = 5e-4           # clean video: the recent tracked frames' median cost is under this (exact masks
                                        # cost 3e-5 - 2e-4 through the mesh; a noisy mask's jaw is too weak a cue)
     twin_frames: int = 10              # after a re-initialisation the 180-degree roll twin is tracked beside it
@@ -185,6 +191,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     good = None          # (frame, state) of the last fit that was not suspect
     twin = None          # the 180-degree roll twin followed beside a fresh re-initialisation
     pending = []         # rows held back until that is decided
+    deferred = None      # (frame, state): a noisy video's search answer, the next frame's second start
     back = None          # frames since a fresh re-initialisation, fitted again backward (TrackConfig.backfill)
     it = iter(frames)
 
@@ -245,9 +252,18 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 clean = med is not None and med < cfg.clean_cost
                 rise = (cfg.joint_rise * med if cfg.joint_rise > 0 and clean
                         and idx - last_joint >= cfg.joint_rise_gap else None)
+                # on a noisy video a smaller rise (a jaw lagging as it opens or closes; not a bad mask, which
+                # costs more and is left to the suspect rule) runs the search too
+                noisy_rise = (med is not None and not clean and cfg.joint_rise_noisy > 0
+                              and idx - last_joint >= cfg.joint_rise_gap_noisy)
+                if noisy_rise:
+                    rise = cfg.joint_rise_noisy * med
+                defer = {} if noisy_rise and cfg.joint_rise_defer else None
                 checks0 = stage.get("n_joint_checks", 0)
                 kept0 = stage.get("n_joint_kept", 0)
                 consecutive = prev is not None and prev_ok == idx - 1
+                # a noisy video's search answer at the frame before: this frame's second start
+                answer = deferred[1] if deferred is not None and deferred[0] == idx - 1 and consecutive else None
                 usual = max(med, cfg.recent_floor) if recent else None
                 held = (_held(cfg, med / max(idx - prev_ok, 1))
                         if recent and prev_ok is not None else cfg)
@@ -260,8 +276,12 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     jump_guard=consecutive,
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
-                    alt=good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None,
-                    views=fv, rise_cost=rise, jaws=clean and cfg.jaw_scan, predict_q=clean)
+                    alt=(answer if answer is not None else
+                         good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None),
+                    alt_gain=cfg.joint_gain if answer is not None else 1.0,
+                    views=fv, rise_cost=rise, jaws=(clean or noisy_rise) and cfg.jaw_scan, predict_q=clean,
+                    defer=defer, rise_cap=_suspect(cfg, usual) if noisy_rise else None)
+                deferred = (idx, defer["state"]) if defer and "state" in defer else None
                 suspect = _suspect(cfg, usual)
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
@@ -387,7 +407,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
          stage: dict | None = None, joint_check: bool = False, fine=None, mode: str | None = None, search=None,
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
          suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None, rise_cost: float | None = None,
-         jaws: bool = False, predict_q: bool = False):
+         jaws: bool = False, predict_q: bool = False, defer: dict | None = None, rise_cap: float | None = None,
+         alt_gain: float = 1.0):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -399,14 +420,18 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     bloat, a part missing) is common, and the search runs if the next frame is no better.
     ``suspect_ok``: the same for a suspect fit that is not far off (after a short mask gap, whose
     frame has no velocity and an older start); one that does not fit runs the search.
-    ``alt``: a second start (T, q) (the last good state before a suspect frame); the lower cost wins.
+    ``alt``: a second start (T, q) (the last good state before a suspect frame); the lower cost wins
+    (``alt_gain``: the second start's fit must cost under this x the main one's).
     ``jump_guard``: ``prev`` is the previous frame's state, so a re-initialisation that jumps far from it
     (``TrackConfig.jump_deg`` ...) and fits worse than a suspect frame is "lost".
     ``views``: this frame's crops (:func:`surgipose.crop.make_views` of ``mask``, no colour), made once by
     the caller; None: made here.
     ``rise_cost``: a tracked fit costing more than this also runs the wrist / jaw search (as ``joint_check``);
     ``jaws``: that search also scans each jaw alone (:func:`surgipose.coarse.jaw_scan`).
-    ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``)."""
+    ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``).
+    ``rise_cap``: ... but not one costing more than this (a noisy video: a bad mask is left to the suspect rule);
+    ``defer``: a dict: that search's winning answer is put in ``defer["state"]`` (for the next frame's second
+    start, ``alt``) instead of replacing this frame's fit."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -477,12 +502,14 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     est2, so2 = fit(alt, np.zeros(3), None)
                 except (RefineError, ValueError):         # the main fit stands
                     est2 = None
-                if est2 is not None and (est is None or est2[2] < est[2]):
+                if est2 is not None and (est is None or est2[2] < alt_gain * est[2]):
                     est, search_out = est2, so2
             add("optimise", to)
             if est is not None and est[3] >= cfg.min_iou:
                 tracked = ("tracked", *est)
-                if (joint_check or (rise_cost is not None and tracked[3] > rise_cost)) and cfg.method == "lm":
+                rise = (rise_cost is not None and tracked[3] > rise_cost
+                        and not (rise_cap is not None and tracked[3] > rise_cap))
+                if (joint_check or rise) and cfg.method == "lm":
                     tj = time.perf_counter()
                     b = joint_recheck(renderer, model, camera, mask, wins[-1], Ks, obs, tracked[1], tracked[2],
                                       cfg.coarse)
@@ -501,8 +528,11 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     stage["n_joint_checks"] = stage.get("n_joint_checks", 0) + 1
                     if b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou:
                         stage["n_joint_kept"] = stage.get("n_joint_kept", 0) + 1
-                        tracked = ("tracked", b[0], b[1], b[2], b[3], tracked[5])
-                        search_out = None            # the search state no longer matches
+                        if defer is not None and not joint_check:
+                            defer["state"] = (b[0], b[1])    # the next frame tells (one noisy frame cannot)
+                        else:
+                            tracked = ("tracked", b[0], b[1], b[2], b[3], tracked[5])
+                            search_out = None            # the search state no longer matches
                 # a suspect fit is re-checked with the coarse estimator at most every recheck_every
                 # frames; a far worse one (lost_factor x that threshold) always is
                 # (suspect: above suspect_factor x what this video's frames cost, or max_cost before
@@ -691,8 +721,10 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     t0 = time.perf_counter()
     lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4, w_prior_rot=0.0)
     ren = fine if fine is not None else renderer
-    sil, states = [], []            # per check frame: converged (track, twin) costs and states
-    for mask, views, main, twin, _ in checks:
+    cr = twin_colour_renderer(ren, model) if colour else None
+    k = cfg.twin_evidence_clip
+    sil, evidence = [], 0.0        # per check frame: converged (track, twin) costs; the clipped log ratios' sum
+    for n, (mask, views, main, twin, rgb) in enumerate(checks):
         views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
         c, st = [np.inf, np.inf], [None, None]
         for j, (T, q) in enumerate((main, twin)):
@@ -703,18 +735,20 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
             if r.ok[0]:
                 c[j], st[j] = float(r.loss[0]), (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
         sil.append(c)
-        states.append(st)
+        if colour:
+            e = ([twin_colour_error(cr, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size) for j in range(2)]
+                 if None not in st else [np.inf, np.inf])
+            if not (np.isfinite(c + e).all() and (np.array(c + e) > 0).all()):
+                colour = False             # a fit or a colour error failed: the silhouette rule decides
+                continue
+            evidence += float(np.clip(np.log(c[1] / c[0]), -k, k) + np.clip(np.log(e[1] / e[0]), -k, k))
+            if abs(evidence) > 2 * k * (len(checks) - n - 1):
+                break                      # the frames left (each within +-2 clip) cannot change its sign
     sil = np.array(sil)
     decided = None
-    if colour and np.isfinite(sil).all() and (sil > 0).all():
-        cr = twin_colour_renderer(ren, model)
-        col = np.array([[twin_colour_error(cr, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size)
-                         for j in range(2)] for (mask, _, _, _, rgb), st in zip(checks, states)])
-        if np.isfinite(col).all() and (col > 0).all():
-            k = cfg.twin_evidence_clip
-            decided = float(np.clip(np.log(sil[:, 1] / sil[:, 0]), -k, k).sum()
-                            + np.clip(np.log(col[:, 1] / col[:, 0]), -k, k).sum()) < 0.0
-            stage["n_twin_colour"] = stage.get("n_twin_colour", 0) + 1
+    if colour:
+        decided = evidence < 0.0
+        stage["n_twin_colour"] = stage.get("n_twin_colour", 0) + 1
     stage["optimise"] += time.perf_counter() - t0
     if decided is not None:
         return decided
