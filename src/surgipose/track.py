@@ -427,11 +427,11 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ``views``: this frame's crops (:func:`surgipose.crop.make_views` of ``mask``, no colour), made once by
     the caller; None: made here.
     ``rise_cost``: a tracked fit costing more than this also runs the wrist / jaw search (as ``joint_check``);
-    ``jaws``: that search also scans each jaw alone (:func:`surgipose.coarse.jaw_scan`).
-    ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``).
     ``rise_cap``: ... but not one costing more than this (a noisy video: a bad mask is left to the suspect rule);
+    ``jaws``: that search also scans each jaw alone (:func:`surgipose.coarse.jaw_scan`);
     ``defer``: a dict: that search's winning answer is put in ``defer["state"]`` (for the next frame's second
-    start, ``alt``) instead of replacing this frame's fit."""
+    start, ``alt``) instead of replacing this frame's fit.
+    ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``)."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -700,7 +700,8 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     over the frames: log(twin / track) of the converged silhouette costs and of the colour errors
     (:func:`twin_colour_error`: the shading of the wrist's one-sided parts), each frame's clipped to
     +-``cfg.twin_evidence_clip`` (one frame whose fit went astray, colour error 1.8x, does not outvote
-    four), and the twin replaces the track where that sum is negative.  A noisy mask's silhouette
+    four), and the twin replaces the track where that sum is negative; the frames are refined in turn
+    until those left (each adding at most 2 clips) cannot change its sign.  A noisy mask's silhouette
     alone picks the truth over its twin on 66 % of frames (dvrk_model, seeds 2-4, states converged
     from the truth), the colour on 83 %;
     over 5 frames the sum picks it in 98 % of windows (silhouette sums alone: 69 % over 3); the
