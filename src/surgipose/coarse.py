@@ -484,10 +484,23 @@ def _joint_grid_scores(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights
     forward-only -> (grid (N, 3), scores (N,))."""
     grid = np.concatenate([_joint_grid(tuple(cfg.grid_pitch_deg), tuple(cfg.grid_yaw_deg), tuple(cfg.grid_jaw_deg),
                                        model.spec.limits), np.asarray(q, float)[None]])
-    Tb = np.broadcast_to(T, (len(grid), 4, 4))
-    sc = score(renderer, obs, K, torch.tensor(Tb, dtype=torch.float32), torch.tensor(grid, dtype=torch.float32),
-               weights)
-    return grid, sc
+    return grid, _score_at(renderer, obs, K, T, grid, weights)
+
+
+def _score_at(renderer, obs, K, T, qs, weights: LossWeights) -> torch.Tensor:
+    """:func:`score` of the joints ``qs`` (N, 3) at one shaft pose ``T`` -> (N,)."""
+    return score(renderer, obs, K, torch.tensor(np.broadcast_to(T, (len(qs), 4, 4)), dtype=torch.float32),
+                 torch.tensor(qs, dtype=torch.float32), weights)
+
+
+def _joint_lines(q, joints, cfg: CoarseConfig, limits) -> np.ndarray:
+    """Joint values from ``q`` with each joint index of ``joints`` alone set to every ``cfg.scan_step_deg``
+    step of [-90, 90] deg, the others held, within the coupled ``limits`` -> (N, 3)."""
+    vals = np.radians(np.arange(-90.0, 90.0 + 1e-9, cfg.scan_step_deg))
+    cand = np.repeat(np.asarray(q, float)[None], len(vals) * len(joints), 0)
+    for k, j in enumerate(joints):
+        cand[k * len(vals):(k + 1) * len(vals), j] = vals
+    return cand[limits.contains(cand)]
 
 
 @lru_cache(maxsize=8)
@@ -525,14 +538,8 @@ def jaw_scan(renderer, model, camera: Camera, mask: np.ndarray, window, T, q, cf
     T, q = np.asarray(T, float), np.asarray(q, float)
     obs, K, _ = make_observation(camera, mask, None, window, cfg.score_size, torch.float32)
     w = replace(cfg.weights, rgb=0.0, silhouette=0.0)
-    vals = np.radians(np.arange(-90.0, 90.0 + 1e-9, cfg.scan_step_deg))
-    n = len(vals)
-    cand = np.repeat(q[None], 2 * n, 0)
-    cand[:n, 1] = vals                            # jaw_1 alone
-    cand[n:, 2] = vals                            # jaw_2 alone
-    cand = np.concatenate([cand[model.spec.limits.contains(cand)], q[None]])     # q itself last
-    sc = score(renderer, obs, K, torch.tensor(np.broadcast_to(T, (len(cand), 4, 4)), dtype=torch.float32),
-               torch.tensor(cand, dtype=torch.float32), w)
+    cand = np.concatenate([_joint_lines(q, (1, 2), cfg, model.spec.limits), q[None]])     # q itself last
+    sc = _score_at(renderer, obs, K, T, cand, w)
     i = int(torch.argmin(sc))
     return cand[i] if float(sc[i]) < gain * float(sc[-1]) else None
 
@@ -544,19 +551,14 @@ def _joint_scan(renderer, model, K, obs, T, q, cost: float, cfg: CoarseConfig, w
     score better than ``q``, else None.  The two jaws are nearly separate in the silhouette, so one
     jaw the grid missed is found with the other held, where the grid's coupled (yaw, jaw) steps left
     it between points."""
-    lim = model.spec.limits
-    vals = np.radians(np.arange(-90.0, 90.0 + 1e-9, cfg.scan_step_deg))
     best, found = np.asarray(q, float), None
     for _ in range(cfg.scan_rounds):
         moved = False
         for j in (1, 2, 0):
-            cand = np.repeat(best[None], len(vals), 0)
-            cand[:, j] = vals
-            cand = cand[lim.contains(cand)]
+            cand = _joint_lines(best, (j,), cfg, model.spec.limits)
             if len(cand) == 0:
                 continue
-            sc = score(renderer, obs, K, torch.tensor(np.broadcast_to(T, (len(cand), 4, 4)), dtype=torch.float32),
-                       torch.tensor(cand, dtype=torch.float32), weights)
+            sc = _score_at(renderer, obs, K, T, cand, weights)
             i = int(torch.argmin(sc))
             if float(sc[i]) < cost:
                 best, cost, found, moved = cand[i], float(sc[i]), cand[i], True

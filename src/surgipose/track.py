@@ -265,6 +265,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 # a noisy video's search answer at the frame before: this frame's second start
                 answer = deferred[1] if deferred is not None and deferred[0] == idx - 1 and consecutive else None
                 usual = max(med, cfg.recent_floor) if recent else None
+                suspect = _suspect(cfg, usual)
                 held = (_held(cfg, med / max(idx - prev_ok, 1))
                         if recent and prev_ok is not None else cfg)
                 waiting = idx - last_init <= cfg.rot_prior_after       # the priors wait after a fresh start
@@ -280,9 +281,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                          good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None),
                     alt_gain=cfg.joint_gain if answer is not None else 1.0,
                     views=fv, rise_cost=rise, jaws=(clean or noisy_rise) and cfg.jaw_scan, predict_q=clean,
-                    defer=defer, rise_cap=_suspect(cfg, usual) if noisy_rise else None)
+                    defer=defer, rise_cap=suspect if noisy_rise else None)
                 deferred = (idx, defer["state"]) if defer and "state" in defer else None
-                suspect = _suspect(cfg, usual)
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
                     # explains the frame better (the free fit wandered along a near tie)
