@@ -158,7 +158,8 @@ def test_joint_recheck_gap_doubles_until_a_search_wins(tmp_path, builtin_tool, v
     monkeypatch.setattr(trk, "joint_recheck", recheck)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
     summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 45), mask,
-                            tmp_path / "k.csv", trk.TrackConfig(twin_frames=0, joint_recheck_every=5), initial=(gt.T_camera_shaft[0], gt.q[0]))
+                            tmp_path / "k.csv", trk.TrackConfig(twin_frames=0, joint_recheck_every=5, read_ahead=0),  # frame marked by the mask callback
+                            initial=(gt.T_camera_shaft[0], gt.q[0]))
     assert summ["status_counts"]["tracked"] == 45
     assert calls == expected           # gaps 5, 10, 20 ... frames; back to 5 after a win
     assert summ["joint_checks"] == {"run": len(expected), "kept": int(win_at is not None)}
@@ -201,7 +202,8 @@ def test_a_cost_rise_on_a_clean_video_searches_the_jaws(tmp_path, builtin_tool, 
     monkeypatch.setattr(trk, "jaw_scan", scan)
     monkeypatch.setattr(trk, "_motion", spy)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise=rise, jaw_scan=True, clean_cost=clean)
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise=rise, jaw_scan=True, clean_cost=clean,
+                          read_ahead=0)      # the mask callback marks the frame being fitted
     summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 24), mask, tmp_path / "k.csv", cfg,
                             initial=(gt.T_camera_shaft[0], gt.q[0]))
     assert scans == expected
@@ -259,7 +261,8 @@ def test_a_smaller_cost_rise_on_a_noisy_video_searches_and_the_next_frame_decide
     monkeypatch.setattr(trk, "jaw_scan", lambda *a: scans.append(now[-1]) and None)
     monkeypatch.setattr(trk, "_one", spy)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_noisy=rise, joint_rise_defer=defer)
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_noisy=rise, joint_rise_defer=defer,
+                          read_ahead=0)      # the mask callback marks the frame being fitted
     summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 24), mask, tmp_path / "k.csv", cfg,
                             initial=(gt.T_camera_shaft[0], gt.q[0]))
     assert checks == expected and scans == expected
@@ -298,7 +301,7 @@ def test_a_suspect_fit_after_a_one_frame_mask_gap_waits_for_the_next_frame(tmp_p
     monkeypatch.setattr(trk, "_suspect", lambda cfg, usual: 1e-12 if now[-1] in (7, 8) else suspect(cfg, usual))
     monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: calls.append(now[-1]) or coarse(*a, **k))
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    cfg = trk.TrackConfig(twin_frames=0, gap_grace=grace, lost_factor=1e12)   # frames 7, 8: suspect, not far off
+    cfg = trk.TrackConfig(twin_frames=0, gap_grace=grace, lost_factor=1e12, read_ahead=0)   # frames 7, 8: suspect, not far off
     trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 10), mask, tmp_path / "k.csv", cfg,
                      initial=(gt.T_camera_shaft[0], gt.q[0]))
     assert calls == expected           # after the gap the search waits for a second suspect frame
@@ -339,7 +342,8 @@ def test_the_frame_after_a_suspect_one_also_starts_from_the_good_state_before_it
     monkeypatch.setattr(trk, "_one", spy)
     monkeypatch.setattr(trk, "refine_lm", lm)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    cfg = trk.TrackConfig(twin_frames=0, lost_factor=1e12, second_start=second)   # frame 5: suspect, not far off
+    cfg = trk.TrackConfig(twin_frames=0, lost_factor=1e12, second_start=second,   # frame 5: suspect, not far off
+                          read_ahead=0)      # the mask callback marks the frame being fitted
     trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 8), mask, tmp_path / "k.csv", cfg,
                      initial=(gt.T_camera_shaft[0], gt.q[0]))
     est = read_csv(tmp_path / "k.csv")
@@ -386,7 +390,8 @@ def test_a_reinitialisation_that_jumps_right_after_a_tracked_frame_is_lost(tmp_p
 
     monkeypatch.setattr(trk, "coarse_estimate", coarse)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    cfg = trk.TrackConfig(twin_frames=0, backfill=0, lost_factor=1e12, jump_deg=20.0 if guard else 0.0)   # no "far" frame
+    cfg = trk.TrackConfig(twin_frames=0, backfill=0, lost_factor=1e12, jump_deg=20.0 if guard else 0.0,   # no "far" frame
+                          read_ahead=0)
     trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 8), mask, tmp_path / "k.csv", cfg,
                      initial=(gt.T_camera_shaft[0], gt.q[0]))
     est = read_csv(tmp_path / "k.csv")
@@ -507,7 +512,7 @@ def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisatio
 
     monkeypatch.setattr(trk, "refine_lm", lm)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, rot_prior=20.0, rot_prior_after=3)
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, rot_prior=20.0, rot_prior_after=3, read_ahead=0)
     trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 10), mask, tmp_path / "k.csv", cfg)
     est = read_csv(tmp_path / "k.csv")
     st, loss = list(est.extras["status"]), np.asarray(est.extras["loss"], float)
@@ -565,7 +570,7 @@ def test_a_suspect_fit_while_the_priors_wait_is_also_fitted_held(tmp_path, built
 
     monkeypatch.setattr(trk, "_one", fake)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, backfill=0, rot_prior_after=10)
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, backfill=0, rot_prior_after=10, read_ahead=0)
     trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 7), mask, tmp_path / "k.csv", cfg)
     est = read_csv(tmp_path / "k.csv")
     st, loss, its = list(est.extras["status"]), np.asarray(est.extras["loss"], float), est.extras["iterations"]
@@ -914,7 +919,8 @@ def test_a_reinitialisation_beside_the_track_reacquires_it_without_following_its
         monkeypatch.setattr(trk, "_one", forced)
         trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 6),
                          lambda i: (cur.__setitem__(0, i), ms[i])[1], tmp_path / f"k{followed}.csv",
-                         trk.TrackConfig(twin_frames=3), initial=(gt.T_camera_shaft[0], gt.q[0]))
+                         trk.TrackConfig(twin_frames=3, read_ahead=0),   # the mask callback marks the frame
+                         initial=(gt.T_camera_shaft[0], gt.q[0]))
         assert read_csv(tmp_path / f"k{followed}.csv").extras["status"][4] == "reinitialised"
         assert len(calls) == (1 if followed else 0)
 
@@ -1035,3 +1041,55 @@ def test_twin_colour_error_fits_gain_and_offset_and_prefers_the_true_state(built
         Tr = T.copy()
         Tr[:3, 3] += T[:3, :3] @ np.array([1.5e-3, 0.0, 0.0])        # 1.5 mm across the shaft: the render's
         assert twin_colour_error(fine, builtin_tool, cam, ms[i], img, Tr, q, 96) > 1.1 * e   # shading misplaced (1.2-1.3 x)
+
+
+def test_read_ahead_keeps_order_raises_in_place_and_stops_its_thread():
+    import threading
+
+    from surgipose.track import read_ahead
+
+    seen = []
+
+    def prepare(i):
+        seen.append(i)
+        if i == 5:
+            raise ValueError("bad mask 5")
+        return i * 10
+
+    for depth in (0, 3):
+        got = []
+        with pytest.raises(ValueError, match="bad mask 5"):
+            for item, p, dt in read_ahead(range(10), prepare, depth):
+                got.append((item, p))
+                assert dt >= 0.0
+        assert got == [(i, 10 * i) for i in range(5)]        # the rows before the bad one, in order
+    # a generator closed early (the caller stopped) stops its thread; nothing is read far past it
+    seen.clear()
+    g = read_ahead(iter(range(1000)), lambda i: i, 2)
+    assert [next(g)[0] for _ in range(3)] == [0, 1, 2]
+    g.close()
+    assert not any(t.name == "surgipose-read-ahead" and t.is_alive() for t in threading.enumerate())
+
+
+def test_reading_ahead_gives_the_same_rows(tmp_path, builtin_tool, video):
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    ms = MaskSource(paths["masks"])
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    tabs, summs = [], []
+    for depth in (0, 4):
+        out = tmp_path / f"k{depth}.csv"
+        summs.append(trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 12),
+                                      lambda i: None if i == 3 else ms[i], out, trk.TrackConfig(read_ahead=depth)))
+        tabs.append(read_csv(out))
+    a, b = tabs
+    assert list(a.extras["status"]) == list(b.extras["status"]) and a.extras["status"][3] == "no_mask"
+    np.testing.assert_array_equal(a.T_camera_shaft, b.T_camera_shaft)
+    np.testing.assert_array_equal(a.q, b.q)
+    assert summs[0]["seconds_per_stage"]["read_wait"] == 0.0 and summs[1]["seconds_per_stage"]["mask"] > 0.0

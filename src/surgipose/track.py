@@ -8,6 +8,8 @@ after the last complete row.
 """
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -108,6 +110,8 @@ class TrackConfig:
                                        # from the track again): one bad mask is likelier than that jump (jump_deg 0: off)
     q_velocity: float = 0.8            # on a clean video (clean_cost) the joints' constant-velocity prediction, this x their
                                        # last frame-to-frame step (a hidden jaw keeps moving; noisy fits' steps are noise)
+    read_ahead: int = 4                # frames decoded, and their masks read, prepared and cropped, by a background
+                                       # thread up to this many frames ahead of the fits (0: one after another)
     min_mask_px: int = 30
     fill_holes: float = 0.01           # enclosed mask holes up to this fraction of its area are filled (0: off)
     use_rgb: bool = True
@@ -176,7 +180,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     writer = TableWriter(out_csv, QUALITY_COLS, append=resume)
     stats = {s: 0 for s in STATUSES}
     times, iters = [], []
-    stage = {k: 0.0 for k in ("decode", "mask", "crop", "optimise", "joint_check", "coarse", "write")}
+    stage = {k: 0.0 for k in ("decode", "mask", "crop", "read_wait", "optimise", "joint_check", "coarse", "write")}
     if information is not None or cfg.report_sd:
         stage["information"] = 0.0
     final = fine if mode is not None else renderer      # the renderer of every frame's last fit
@@ -193,7 +197,19 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     pending = []         # rows held back until that is decided
     deferred = None      # (frame, state): a noisy video's search answer, the next frame's second start
     back = None          # frames since a fresh re-initialisation, fitted again backward (TrackConfig.backfill)
-    it = iter(frames)
+
+    def prepare(item):
+        """A frame's usable mask and its silhouette crops (None for a frame done before a resume), with the
+        seconds each took."""
+        if item[0] in done:
+            return None, None, 0.0, 0.0
+        t0 = time.perf_counter()
+        m = usable_mask(masks(item[0]), cfg)
+        t1 = time.perf_counter()
+        fv = make_views(camera, m, None, cfg.crop_size, cfg.full_size) if m is not None and not cfg.needs_rgb else None
+        return m, fv, t1 - t0, time.perf_counter() - t1
+
+    it = read_ahead(frames, prepare, cfg.read_ahead)
 
     def flush():
         """Write the held rows, with their information's standard deviations (and keep the information)."""
@@ -217,25 +233,25 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
     try:
         while True:
-            td = time.perf_counter()
+            tw0 = time.perf_counter()
             try:
-                idx, rgb, t_s = next(it)
+                (idx, rgb, t_s), (m, fv, t_mask, t_crop), t_dec = next(it)
             except StopIteration:
                 break
-            stage["decode"] += time.perf_counter() - td
+            # with read_ahead, decode / mask / crop are the background thread's seconds (beside the fits'),
+            # read_wait what the fits waited for them
+            if cfg.read_ahead > 0:
+                stage["read_wait"] += time.perf_counter() - tw0
+            stage["decode"] += t_dec
+            stage["mask"] += t_mask
+            stage["crop"] += t_crop
             if idx in done:
                 continue
-            t0 = time.perf_counter()
-            m = usable_mask(masks(idx), cfg)
-            stage["mask"] += time.perf_counter() - t0
+            t0 = time.perf_counter() - t_mask - t_crop      # the row's ms: its mask and crops, and its fits
             img = image_of(rgb) if cfg.needs_rgb else None      # the colour the fits use (else not converted)
             # (not written) the frame's mask and colour, for the roll twin's colour check (TrackConfig.twin_rgb)
             row = {"frame": idx, "time_s": t_s, "_mask": m, "_rgb": rgb}
-            fv = None            # this frame's crops, made once (silhouette fits; the colour crop is per call)
-            if m is not None and not cfg.needs_rgb:
-                tc = time.perf_counter()
-                fv = make_views(camera, m, None, cfg.crop_size, cfg.full_size)
-                stage["crop"] += time.perf_counter() - tc
+            # fv: this frame's crops, made once (silhouette fits; the colour crop is per call)
             if m is None:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
                 vel = search = None
@@ -401,6 +417,72 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             "twin_colour_checks": colour_checks,   # roll-twin windows decided with the frames' colour
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
+
+
+_END = object()
+
+
+def read_ahead(items, prepare, depth: int):
+    """Yields (item, prepare(item), seconds reading the item) for each item of the iterable ``items``.
+    With ``depth`` > 0 a background thread reads and prepares them up to ``depth`` items ahead (video
+    decoding and PNG reading release the interpreter lock, so they overlap the caller's work); an
+    exception in either is raised here, in the item's place, and closing the generator stops the
+    thread.  ``depth`` 0: one after another, in the caller's thread."""
+    if depth <= 0:
+        it = iter(items)
+        while True:
+            t0 = time.perf_counter()
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            dt = time.perf_counter() - t0
+            yield item, prepare(item), dt
+    q, stop = queue.Queue(maxsize=depth), threading.Event()
+
+    def put(x):
+        while not stop.is_set():
+            try:
+                q.put(x, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work():
+        it = iter(items)
+        try:
+            while not stop.is_set():
+                t0 = time.perf_counter()
+                try:
+                    item = next(it)
+                except StopIteration:
+                    break
+                dt = time.perf_counter() - t0
+                if not put((item, prepare(item), dt)):
+                    return
+        except BaseException as e:          # raised in the caller, in this item's place
+            put(("raise", e))
+            return
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+        put(_END)
+
+    th = threading.Thread(target=work, name="surgipose-read-ahead", daemon=True)
+    th.start()
+    try:
+        while True:
+            x = q.get()
+            if x is _END:
+                return
+            if len(x) == 2 and x[0] == "raise":
+                raise x[1]
+            yield x
+    finally:
+        stop.set()
+        th.join(timeout=5.0)
 
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
