@@ -946,20 +946,20 @@ def test_twin_veto_sums_the_converged_costs_over_the_windows_check_frames(monkey
     rows = [(k, ("tracked", twin, np.zeros(3))) for k in range(5)]
     for f, (a, b) in {0: (1.0, 2.0), 2: (1.0, 1.5), 4: (1.0, 0.8), 3: (9.0, 0.0)}.items():
         cost[(f, 1.0)], cost[(f, 2.0)] = a, b
-    cfg = trk.TrackConfig(twin_check_frames=3)
+    cfg = trk.TrackConfig(twin_check_frames=3, twin_cross=False)     # state to state (the families: below)
     checks = trk._twin_checks(pending, rows, None, (4, None), st(main), st(twin), cfg)
     assert [c[1][0] for c in checks] == [0, 2, 4]
     stage = {"optimise": 0.0}
     replaces = lambda ch, c=cfg, better=True: trk._twin_replaces(None, None, None, None, ch, c, stage, better)
     assert not replaces(checks)                                                  # 3.0 vs 4.3: the track stays
-    one = trk.TrackConfig(twin_check_frames=1)
+    one = trk.TrackConfig(twin_check_frames=1, twin_cross=False)
     last = trk._twin_checks(pending, rows, None, (4, None), st(main), st(twin), one)
     assert [c[1][0] for c in last] == [4] and replaces(last, one)
     assert not replaces(last, one, False)        # converged better, but the tracked costs were not: it stays
     cost[(0, 2.0)] = 0.5                                                         # now the twin fits better in sum
     assert replaces(checks)
-    assert replaces(checks, trk.TrackConfig(twin_polish_iters=0))
-    assert not replaces(checks, trk.TrackConfig(twin_polish_iters=0), False)
+    assert replaces(checks, trk.TrackConfig(twin_polish_iters=0, twin_cross=False))
+    assert not replaces(checks, trk.TrackConfig(twin_polish_iters=0, twin_cross=False), False)
     assert [c[1][0] for c in trk._twin_checks(pending, rows, None, (4, None), st(main), st(twin), trk.TrackConfig())] \
         == [0, 1, 2, 4]                         # the default 5 check frames (row 3 has no crops)
 
@@ -984,7 +984,7 @@ def test_twin_decided_by_silhouette_and_colour_together_where_the_frames_colour_
     img, m = np.zeros((4, 4, 3)), np.ones((4, 4), bool)
     checks = [(m, (0, None), main, twin, img), (m, (1, None), main, twin, img)]
     stage = {"optimise": 0.0}
-    cfg = trk.TrackConfig()
+    cfg = trk.TrackConfig(twin_cross=False)          # state to state (the families: the next test)
     decide = lambda ch, c=cfg, better=False: trk._twin_replaces(None, None, None, None, ch, c, stage, better)
     col.update({1.0: 1.1, 2.0: 1.0})             # the twin's colour fits 10 % better: it outweighs 2 %
     assert decide(checks) and stage["n_twin_colour"] == 1
@@ -994,7 +994,7 @@ def test_twin_decided_by_silhouette_and_colour_together_where_the_frames_colour_
     assert not decide(checks)
     col.update({1.0: 1.1, 2.0: 1.0})
     no_colour = [c[:4] + (None,) for c in checks]
-    assert not decide(no_colour) and not decide(checks, trk.TrackConfig(twin_rgb=False))
+    assert not decide(no_colour) and not decide(checks, trk.TrackConfig(twin_rgb=False, twin_cross=False))
     sil[2.0] = 0.8                               # without colour: the tracked costs and the converged sums
     assert decide(no_colour, better=True) and not decide(no_colour, better=False)
     sil[2.0] = 1.0                               # one frame's colour far off (its fit went astray) against a
@@ -1014,6 +1014,44 @@ def test_twin_decided_by_silhouette_and_colour_together_where_the_frames_colour_
     monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: calls.append(Ks) or R(
         {1.0: 1.0, 2.0: 1.01}[float(T[0, 0])], T))
     assert not decide(ten) and len(calls) == 20
+
+
+def test_twin_decision_compares_roll_families_each_at_its_best_state(monkeypatch):
+    """Each side of the twin decision is its converged state or the roll twin of the other side's
+    converged state refined, whichever fits the better: a track that settled in a worse local minimum
+    of its own roll (here cost 1.3, where its roll's better basin, reached from the twin, costs 0.9)
+    is not replaced by a twin costing 1.0; compared state to state it is."""
+    import surgipose.track as trk
+    from surgipose.joints import roll_twin
+
+    class R:
+        def __init__(self, c, T):
+            self.loss, self.ok = [c], [True]
+            self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
+
+    # the LM's result per start (told apart by its x and roll): the roll twin of the converged twin
+    # lands in a better basin of the track's roll than the track's own start reached
+    main, twin = np.eye(4), np.eye(4)
+    main[0, 3], twin[0, 3] = 0.01, 0.02
+    flip = lambda T: roll_twin(T, np.zeros(3))[0]
+    key = lambda T: (round(float(T[0, 3]), 6), round(float(T[0, 0])))     # where, and which roll
+    assert len({key(main), key(twin), key(flip(main)), key(flip(twin))}) == 4
+    basin = {key(main): (1.3, main), key(twin): (1.0, twin), key(flip(twin)): (0.9, flip(twin)),
+             key(flip(main)): (1.1, flip(main))}
+    starts = []
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: starts.append(key(T)) or R(
+        basin[key(T)][0], basin[key(T)][1]))
+    col = lambda ren, model, cam, mask, image, T, q, size: 1.0         # the colour ties
+    monkeypatch.setattr(trk, "twin_colour_error", col)
+    m, img = np.ones((4, 4), bool), np.zeros((4, 4, 3))
+    checks = [(m, (f, None), (main, np.zeros(3)), (twin, np.zeros(3)), img) for f in range(3)]
+    decide = lambda c: trk._twin_replaces(None, None, None, None, checks, c, {"optimise": 0.0}, True)
+    assert decide(trk.TrackConfig(twin_cross=False))           # 1.0 < 1.3: the twin replaces the track
+    starts.clear()
+    assert not decide(trk.TrackConfig())                       # families: 0.9 (track's roll) < 1.0: it stays
+    assert starts[:4] == [key(main), key(twin), key(flip(twin)), key(flip(main))]
+    basin[key(flip(twin))] = (1.2, flip(twin))                 # no better basin of the track's roll: replaced
+    assert decide(trk.TrackConfig())
 
 
 def test_twin_colour_error_fits_gain_and_offset_and_prefers_the_true_state(builtin_tool, video):

@@ -83,6 +83,8 @@ class TrackConfig:
                                        # parts, which a noisy mask's silhouette cannot show; see _twin_replaces)
     twin_rgb_size: int = 256           # ... the distal crop that compares the colour, px
     twin_evidence_clip: float = 0.1    # ... each frame's log ratio (per cue) clipped to +- this
+    twin_cross: bool = True            # ... each side's best of its own converged state and the roll twin of the other
+                                       # side's (each start can settle in a worse local minimum of its own roll)
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
                                        # taken when it costs at most twin_tie x as much (the silhouettes are near twins)
     rot_prior: float = 20.0            # the per-frame LMs hold the shaft rotation near its start, weighted by this x
@@ -790,6 +792,13 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     tracker checks every frame of its window (``cfg.twin_check_frames``).  The
     silhouette's log ratios are larger where the mask is exact, and then weigh the more.
 
+    Each side is a roll family rather than one state (``cfg.twin_cross``): its converged state or the
+    roll twin of the other side's converged state refined, whichever fits the better.  A start that
+    lags the motion can settle in a local minimum of its own roll (dvrk_model needle pickup seed 2,
+    noisy masks: the track's yaw 10 deg off on frames 7-9, costing 1.12e-3 where the twin of the
+    converged twin reached 7.6e-4 at the truth's roll); compared state to state, the window summed
+    -0.22 and the twin replaced the right track, family to family +0.34.
+
     Without colour the twin replaces the track when its tracked costs were the lower
     (``tracked_better``) and, converged, it still fits them better in sum: the tracked costs come from
     a few LM iterations per frame, so they also measure how far each track lags the motion (with exact
@@ -810,13 +819,15 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     for n, (mask, views, main, twin, rgb) in enumerate(checks):
         views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
         c, st = [np.inf, np.inf], [None, None]
-        for j, (T, q) in enumerate((main, twin)):
-            try:
-                r = refine_lm(ren, model, views[0], views[1], torch.as_tensor(T), torch.as_tensor(q), lm)
-            except (RefineError, ValueError):
-                continue
-            if r.ok[0]:
-                c[j], st[j] = float(r.loss[0]), (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
+        for j, S in enumerate((main, twin)):
+            c[j], st[j] = _converged(ren, model, views, S, lm)
+        if cfg.twin_cross and None not in st:
+            # each side also from the roll twin of the other's converged state: the same roll family, and
+            # where one start settled in a local minimum of its own (a yaw 10 deg off) that start can lie
+            # in the better basin; a family is its best state
+            for j, (cx, sx) in enumerate([_converged(ren, model, views, roll_twin(*st[1 - j]), lm) for j in range(2)]):
+                if cx < c[j]:
+                    c[j], st[j] = cx, sx
         sil.append(c)
         if colour:
             e = ([twin_colour_error(cr, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size) for j in range(2)]
@@ -836,6 +847,17 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     if decided is not None:
         return decided
     return tracked_better and sil[:, 0].sum() > sil[:, 1].sum()
+
+
+def _converged(renderer, model, views, S, lm):
+    """(cost, state) of ``S`` refined by the LM ``lm`` on the crops ``views``; (inf, None) where it fails."""
+    try:
+        r = refine_lm(renderer, model, views[0], views[1], torch.as_tensor(S[0]), torch.as_tensor(S[1]), lm)
+    except (RefineError, ValueError):
+        return np.inf, None
+    if not r.ok[0]:
+        return np.inf, None
+    return float(r.loss[0]), (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
 
 
 def twin_colour_renderer(renderer, model):
