@@ -424,6 +424,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 _END = object()
 
 
+class _Raised:
+    """An exception of :func:`read_ahead`'s thread, to be raised in the caller."""
+
+    def __init__(self, exc: BaseException):
+        self.exc = exc
+
+
 def read_ahead(items, prepare, depth: int):
     """Yields (item, prepare(item), seconds reading the item) for each item of the iterable ``items``.
     With ``depth`` > 0 a background thread reads and prepares them up to ``depth`` items ahead (video
@@ -464,7 +471,7 @@ def read_ahead(items, prepare, depth: int):
                 if not put((item, prepare(item), dt)):
                     return
         except BaseException as e:          # raised in the caller, in this item's place
-            put(("raise", e))
+            put(_Raised(e))
             return
         finally:
             close = getattr(it, "close", None)
@@ -479,8 +486,8 @@ def read_ahead(items, prepare, depth: int):
             x = q.get()
             if x is _END:
                 return
-            if len(x) == 2 and x[0] == "raise":
-                raise x[1]
+            if isinstance(x, _Raised):
+                raise x.exc
             yield x
     finally:
         stop.set()
