@@ -438,15 +438,8 @@ def read_ahead(items, prepare, depth: int):
     exception in either is raised here, in the item's place, and closing the generator stops the
     thread.  ``depth`` 0: one after another, in the caller's thread."""
     if depth <= 0:
-        it = iter(items)
-        while True:
-            t0 = time.perf_counter()
-            try:
-                item = next(it)
-            except StopIteration:
-                return
-            dt = time.perf_counter() - t0
-            yield item, prepare(item), dt
+        yield from _prepared(items, prepare)
+        return
     q, stop = queue.Queue(maxsize=depth), threading.Event()
 
     def put(x):
@@ -459,24 +452,16 @@ def read_ahead(items, prepare, depth: int):
         return False
 
     def work():
-        it = iter(items)
+        g = _prepared(items, prepare)
         try:
-            while not stop.is_set():
-                t0 = time.perf_counter()
-                try:
-                    item = next(it)
-                except StopIteration:
-                    break
-                dt = time.perf_counter() - t0
-                if not put((item, prepare(item), dt)):
+            for x in g:
+                if stop.is_set() or not put(x):
                     return
         except BaseException as e:          # raised in the caller, in this item's place
             put(_Raised(e))
             return
         finally:
-            close = getattr(it, "close", None)
-            if close is not None:
-                close()
+            g.close()
         put(_END)
 
     th = threading.Thread(target=work, name="surgipose-read-ahead", daemon=True)
@@ -492,6 +477,25 @@ def read_ahead(items, prepare, depth: int):
     finally:
         stop.set()
         th.join(timeout=5.0)
+
+
+def _prepared(items, prepare):
+    """(item, prepare(item), seconds reading the item) for each item of ``items``, in this thread; the
+    source is closed when this generator is."""
+    it = iter(items)
+    try:
+        while True:
+            t0 = time.perf_counter()
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            dt = time.perf_counter() - t0
+            yield item, prepare(item), dt
+    finally:
+        close = getattr(it, "close", None)
+        if close is not None:
+            close()
 
 
 def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_recheck: bool = True,
@@ -673,12 +677,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     status = "reinitialised" if ok else "lost"
     search_new = None
     if ok and mode == "exact":           # the search model's own fit here, so that the next frame has its motion
-        try:
-            r = refine_lm(renderer, model, views[0], views[1], torch.tensor(T), torch.tensor(q), cfg.lm)
-            if r.ok[0]:
-                search_new = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
-        except (RefineError, ValueError):
-            pass
+        search_new = _converged(renderer, model, views, (T, q), cfg.lm)[1]
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
 
 
@@ -857,7 +856,8 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
 
 
 def _converged(renderer, model, views, S, lm):
-    """(cost, state) of ``S`` refined by the LM ``lm`` on the crops ``views``; (inf, None) where it fails."""
+    """(cost, state) of ``S`` refined by the LM ``lm`` on the crops ``views``; (inf, None) where it fails
+    (a refinement error, or a result that is not usable)."""
     try:
         r = refine_lm(renderer, model, views[0], views[1], torch.as_tensor(S[0]), torch.as_tensor(S[1]), lm)
     except (RefineError, ValueError):
