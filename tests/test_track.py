@@ -585,6 +585,56 @@ def test_a_suspect_fit_while_the_priors_wait_is_also_fitted_held(tmp_path, built
     assert int(float(its[4])) == (free[3] + held[3] if held_better else free[3])
 
 
+@pytest.mark.parametrize("confirm,found", [((3, 9), True), ((3, 9), False), ((), True)])
+def test_a_costly_first_search_is_confirmed_a_few_frames_later(tmp_path, builtin_tool, video, monkeypatch, confirm,
+                                                              found):
+    """The first frame's search settles in the roll twin (cost 5e-3, over max_cost) and the track follows
+    it at what then looks like this video's usual cost (3.6e-3, the truth's 8e-4). TrackConfig.confirm_after
+    runs the search again 3 frames later, which finds the tool; the frames before are fitted again backward
+    from it. A search that finds nothing better leaves the track (frame 9 is not searched: the track costs
+    under max_cost there). Off: the twin is tracked throughout."""
+    import surgipose.track as trk
+    from surgipose.coarse import CoarseResult
+    from surgipose.geometry import rotation_angle
+    from surgipose.joints import roll_twin
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, calls = [], []
+
+    def mask(i):
+        now.append(i)
+        return ms[i]
+
+    def coarse(*a, **k):           # first the twin, then the truth of the frame asked
+        calls.append(now[-1])
+        if len(calls) == 1 or not found:
+            return CoarseResult(*roll_twin(gt.T_camera_shaft[0], gt.q[0]), 5e-3, 0.9, 1, 0.0, None)
+        return CoarseResult(gt.T_camera_shaft[now[-1]].copy(), gt.q[now[-1]].copy(), 1e-4, 0.98, 1, 0.0, None)
+
+    monkeypatch.setattr(trk, "coarse_estimate", coarse)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, read_ahead=0, confirm_after=confirm)
+    s = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 12), mask, tmp_path / "k.csv", cfg)
+    est = read_csv(tmp_path / "k.csv")
+    st = list(est.extras["status"])
+    rot = np.degrees([rotation_angle(a[:3, :3], b[:3, :3]) for a, b in zip(est.T_camera_tooltip, gt.T_camera_tooltip)])
+    if confirm and not found:
+        assert calls == [0, 3] and st == ["reinitialised"] + ["tracked"] * 11 and rot.min() > 170.0   # (frame 9: 2.7e-3)
+    elif confirm:
+        assert calls == [0, 3] and st == ["reinitialised", "tracked", "tracked", "reinitialised"] + ["tracked"] * 8
+        assert rot.max() < 3.0 and s["backfilled_rows"] >= 3      # frames 0-2 too
+        assert float(est.extras["loss"][:3].astype(float).max()) < 1.5e-3
+    else:
+        assert calls == [0] and st == ["reinitialised"] + ["tracked"] * 11
+        assert rot.min() > 170.0
+
+
 @pytest.mark.parametrize("backfill", [10, 0])
 def test_frames_after_a_reinitialisation_are_fitted_again_backward(tmp_path, builtin_tool, video, monkeypatch,
                                                                   backfill):

@@ -44,6 +44,10 @@ class TrackConfig:
     recheck_every: int = 15            # ... at most this often, and its answer kept only if it fits better;
     recheck_max: int = 240             # each re-check the track survives doubles that gap, up to this
                                        # (a noisy video is suspect all along; a re-initialisation resets it)
+    confirm_after: tuple = (3, 9)      # a re-initialisation costing more than max_cost (a wrong basin the first
+                                       # frame's search settled in, whose cost then sets what the video "usually"
+                                       # costs) is searched again this many frames after it, while the track
+                                       # still costs more than max_cost; kept where it fits better (() : off)
     suspect_factor: float = 2.0        # after that: above this x the recent tracked frames' median cost (what
                                        # this video's fits cost: clean masks 1e-5, noisy 2e-3), so that a fit
                                        # drifting into a wrong basin on a clean video is caught early
@@ -191,6 +195,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     search = None        # "exact" mode: the search model's own state at prev_ok
     recent = []          # costs of the last tracked frames (what this video's fits usually cost)
     last_coarse = last_joint = last_init = -10**9
+    confirm_at = set()   # frames where a costly re-initialisation is searched again (TrackConfig.confirm_after)
     recheck_gap = cfg.recheck_every
     joint_gap = cfg.joint_recheck_every
     was_suspect = False  # the last frame's fit was suspect (the next one is not excused)
@@ -299,7 +304,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                          good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None),
                     alt_gain=cfg.joint_gain if answer is not None else 1.0,
                     views=fv, rise_cost=rise, jaws=(clean or noisy_rise) and cfg.jaw_scan, predict_q=clean,
-                    defer=defer, rise_cap=suspect if noisy_rise else None)
+                    defer=defer, rise_cap=suspect if noisy_rise else None,
+                    confirm=consecutive and idx in confirm_at)
                 deferred = (idx, defer["state"]) if defer and "state" in defer else None
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
@@ -325,6 +331,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                                  else min(2 * joint_gap, max(cfg.joint_recheck_max, cfg.joint_recheck_every)))
                 if status == "reinitialised":
                     last_init = idx
+                    confirm_at = {idx + d for d in cfg.confirm_after} if loss > cfg.max_cost else set()
                 if ran:
                     last_coarse = idx
                     recheck_gap = (min(2 * recheck_gap, cfg.recheck_max) if status == "tracked"
@@ -358,6 +365,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     if status == "tracked" and not glitch:
                         back.append((len(pending), idx, m))
                     elif status != "tracked":
+                        if (status == "reinitialised" and T is not None and back[-1][1] == idx - 1
+                                and cfg.method == "lm"):
+                            # re-initialised again right after frames that tracked: they followed the basin
+                            # this search left, and are fitted again backward from its state
+                            _backfill(renderer, model, camera, back + [(len(pending), idx, m)], pending, (T, q),
+                                      None, cfg, stage, fine, mode,
+                                      _held(cfg, float(np.median(recent))) if recent else cfg)
                         back = None              # lost, or re-initialised again: it starts over
                 if status == "reinitialised" and cfg.backfill > 0 and cfg.method == "lm" and T is not None:
                     back = [(len(pending), idx, m)]
@@ -503,7 +517,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
          suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None, rise_cost: float | None = None,
          jaws: bool = False, predict_q: bool = False, defer: dict | None = None, rise_cap: float | None = None,
-         alt_gain: float = 1.0):
+         alt_gain: float = 1.0, confirm: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -526,7 +540,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ``jaws``: that search also scans each jaw alone (:func:`surgipose.coarse.jaw_scan`);
     ``defer``: a dict: that search's winning answer is put in ``defer["state"]`` (for the next frame's second
     start, ``alt``) instead of replacing this frame's fit.
-    ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``)."""
+    ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``).
+    ``confirm``: a tracked fit costing more than ``cfg.max_cost`` runs the coarse search (a costly
+    re-initialisation confirmed, ``cfg.confirm_after``); its answer is kept where it fits better."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -538,6 +554,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
 
     tracked = None
     search_out = None
+    confirming = False
     if prev is not None:
         step, qstep = _motion(vel, cfg.q_velocity if predict_q else 0.0)       # constant-velocity prediction
         try:
@@ -634,9 +651,11 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 # there are any: noisy masks cost more, and a re-initialisation there is a coin toss)
                 suspect = _suspect(cfg, usual_cost)
                 far = tracked[3] > cfg.lost_factor * suspect
-                if (cfg.method != "lm" or tracked[3] <= suspect or glitch_ok
-                        or ((suspect_ok or not allow_recheck) and not far)):
-                    return (*tracked, False, search_out)
+                if cfg.method != "lm" or tracked[3] <= suspect or glitch_ok or ((suspect_ok or not allow_recheck)
+                                                                                and not far):
+                    if not (confirm and cfg.method == "lm" and tracked[3] > cfg.max_cost):
+                        return (*tracked, False, search_out)
+                    confirming = True        # the search runs for the confirmation alone
         except (RefineError, ValueError):
             pass
         if tracked is None and glitch_ok and cfg.method == "lm":
@@ -667,7 +686,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     finally:
         add("coarse", tk)
     if tracked is not None and not loss < 0.8 * tracked[3]:
-        return (*tracked, True, search_out)      # the suspect track still explains the frame best
+        # the suspect track still explains the frame best (a confirmation that the track passes is no
+        # re-check: the re-check and wrist / jaw schedules go on as they were)
+        return (*tracked, not confirming, search_out)
     # iou: hard IoU in the distal crop; a fit far worse than a track's is no re-initialisation
     ok = iou >= cfg.min_iou and not loss > cfg.lost_factor * cfg.max_cost
     if usual_cost is not None and loss > cfg.lost_factor * usual_cost:
