@@ -585,14 +585,15 @@ def test_a_suspect_fit_while_the_priors_wait_is_also_fitted_held(tmp_path, built
     assert int(float(its[4])) == (free[3] + held[3] if held_better else free[3])
 
 
-@pytest.mark.parametrize("confirm,found", [((3, 9), True), ((3, 9), False), ((), True)])
+@pytest.mark.parametrize("confirm,found,misses", [((3, 9), True, 4), ((3, 9), False, 4), ((), True, 4),
+                                                  ((3, 9), True, 0)])
 def test_a_costly_first_search_is_confirmed_a_few_frames_later(tmp_path, builtin_tool, video, monkeypatch, confirm,
-                                                              found):
+                                                              found, misses):
     """The first frame's search settles in the roll twin (cost 5e-3, over max_cost) and the track follows
     it at what then looks like this video's usual cost (3.6e-3, the truth's 8e-4). TrackConfig.confirm_after
     runs the search again 3 frames later, which finds the tool; the frames before are fitted again backward
     from it. A search that finds nothing better leaves the track (frame 9 is not searched: the track costs
-    under max_cost there). Off: the twin is tracked throughout."""
+    under max_cost there). Off (or confirm_misses spent): the twin is tracked throughout."""
     import surgipose.track as trk
     from surgipose.coarse import CoarseResult
     from surgipose.geometry import rotation_angle
@@ -619,11 +620,14 @@ def test_a_costly_first_search_is_confirmed_a_few_frames_later(tmp_path, builtin
 
     monkeypatch.setattr(trk, "coarse_estimate", coarse)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, read_ahead=0, confirm_after=confirm)
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, read_ahead=0, confirm_after=confirm,
+                          confirm_misses=misses)
+    confirm = confirm if misses else ()
     s = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 12), mask, tmp_path / "k.csv", cfg)
     est = read_csv(tmp_path / "k.csv")
     st = list(est.extras["status"])
     rot = np.degrees([rotation_angle(a[:3, :3], b[:3, :3]) for a, b in zip(est.T_camera_tooltip, gt.T_camera_tooltip)])
+    assert s["confirmations"] == {"run": int(bool(confirm)), "kept": int(bool(confirm) and found)}
     if confirm and not found:
         assert calls == [0, 3] and st == ["reinitialised"] + ["tracked"] * 11 and rot.min() > 170.0   # (frame 9: 2.7e-3)
     elif confirm:

@@ -48,6 +48,7 @@ class TrackConfig:
                                        # frame's search settled in, whose cost then sets what the video "usually"
                                        # costs) is searched again this many frames after it, while the track
                                        # still costs more than max_cost; kept where it fits better (() : off)
+    confirm_misses: int = 4            # ... until this many of those searches in a video found nothing better
     suspect_factor: float = 2.0        # after that: above this x the recent tracked frames' median cost (what
                                        # this video's fits cost: clean masks 1e-5, noisy 2e-3), so that a fit
                                        # drifting into a wrong basin on a clean video is caught early
@@ -331,7 +332,11 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                                  else min(2 * joint_gap, max(cfg.joint_recheck_max, cfg.joint_recheck_every)))
                 if status == "reinitialised":
                     last_init = idx
-                    confirm_at = {idx + d for d in cfg.confirm_after} if loss > cfg.max_cost else set()
+                    # (no longer once confirm_misses searches found nothing better: a video whose fits all cost
+                    # that much, real masks of a mismatched model, does not pay for them again and again)
+                    misses = stage.get("n_confirm", 0) - stage.get("n_confirm_kept", 0)
+                    costly = loss > cfg.max_cost and misses < cfg.confirm_misses
+                    confirm_at = {idx + d for d in cfg.confirm_after} if costly else set()
                 if ran:
                     last_coarse = idx
                     recheck_gap = (min(2 * recheck_gap, cfg.recheck_max) if status == "tracked"
@@ -425,12 +430,14 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     checks = {"run": int(stage.pop("n_joint_checks", 0)), "kept": int(stage.pop("n_joint_kept", 0))}
     backfilled = int(stage.pop("n_backfilled", 0))
     colour_checks = int(stage.pop("n_twin_colour", 0))
+    confirms = {"run": int(stage.pop("n_confirm", 0)), "kept": int(stage.pop("n_confirm_kept", 0))}
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
             "joint_checks": checks,        # wrist / jaw re-checks run, and how many replaced the track
             "backfilled_rows": backfilled,  # rows after re-initialisations replaced by the backward fit
             "twin_colour_checks": colour_checks,   # roll-twin windows decided with the frames' colour
+            "confirmations": confirms,     # costly re-initialisations searched again, and the searches kept
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
 
@@ -656,6 +663,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     if not (confirm and cfg.method == "lm" and tracked[3] > cfg.max_cost):
                         return (*tracked, False, search_out)
                     confirming = True        # the search runs for the confirmation alone
+                    stage["n_confirm"] = stage.get("n_confirm", 0) + 1
         except (RefineError, ValueError):
             pass
         if tracked is None and glitch_ok and cfg.method == "lm":
@@ -695,6 +703,10 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
         ok = False                       # far worse than this video's fits: not the tool (or not its mask)
     if ok and jump_guard and loss > _suspect(cfg, usual_cost) and _jumps(model, prev, (T, q), cfg):
         ok = False
+    if confirming:
+        if not ok:                       # the track stands: a confirmation never loses a tracked frame
+            return (*tracked, False, search_out)
+        stage["n_confirm_kept"] = stage.get("n_confirm_kept", 0) + 1
     status = "reinitialised" if ok else "lost"
     search_new = None
     if ok and mode == "exact":           # the search model's own fit here, so that the next frame has its motion
