@@ -690,6 +690,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                         and rotation_angle(tw[0][:3, :3], prev[0][:3, :3]) < rotation_angle(T[:3, :3], prev[0][:3, :3])):
                     T, q, loss, iou = tw[:4]
     except (RefineError, ValueError):
+        if confirming:                   # the track stands, as it was
+            return (*tracked, False, search_out)
         return (*tracked, True, None) if tracked is not None else ("lost", None, None, np.nan, np.nan, 0, True, None)
     finally:
         add("coarse", tk)
