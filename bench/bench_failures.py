@@ -28,11 +28,10 @@ from surgipose.camera_io import load_camera
 from surgipose.crop import make_views
 from surgipose.evaluate import WITHIN_DEG, WITHIN_MM, per_frame_errors
 from surgipose.masks import MaskSource
-from surgipose.refine import refine_lm
 from surgipose.render.mesh import MeshRenderer
 from surgipose.table import read_csv
 from surgipose.tool import load_tool
-from surgipose.track import TrackConfig, usable_mask
+from surgipose.track import TrackConfig, _converged, usable_mask
 
 CLASSES = ("unobservable", "near tie", "search 10-30 %", "search >= 30 %", "no estimate")
 
@@ -77,11 +76,9 @@ def main():
         ratio = np.nan
         if m is not None and j is not None and pf["valid"][k]:
             views = make_views(cam, m, None, cfg.crop_size, cfg.full_size)
-            costs = []
-            for T, q in ((gt.T_camera_shaft[gt_row[f]], gt.q[gt_row[f]]), (est.T_camera_shaft[j], est.q[j])):
-                r = refine_lm(fine, model, views[0], views[1], torch.as_tensor(T), torch.as_tensor(q), lm)
-                costs.append(float(r.loss[0]) if r.ok[0] else np.inf)
-            ratio = costs[1] / costs[0]
+            c_truth = _converged(fine, model, views, (gt.T_camera_shaft[gt_row[f]], gt.q[gt_row[f]]), lm)[0]
+            c_est = _converged(fine, model, views, (est.T_camera_shaft[j], est.q[j]), lm)[0]
+            ratio = c_est / c_truth
         sd = ((np.degrees(float(est.extras["yaw_sd"][j])), np.degrees(float(est.extras["jaw_sd"][j])))
               if has_sd and j is not None else (np.nan, np.nan))
         out[classify(ratio)].append((f, pf["pos_err_mm"][k], pf["rot_err_deg"][k], *sd))

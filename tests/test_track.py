@@ -35,6 +35,15 @@ def _run(builtin_tool, cam, paths, out_csv, drop=(), resume=False, stop=8, initi
                             resume=resume, initial=init)
 
 
+def _recording(ms, now):
+    """A mask callback that reads ``ms`` and records each frame asked in ``now`` (with ``read_ahead=0``,
+    the frame the tracker works on)."""
+    def mask(i):
+        now.append(i)
+        return ms[i]
+    return mask
+
+
 def _assert_information_matches(info, renderer, cam, est, masks, cfg=None):
     """The information the tracker made as it wrote each row equals what tracked_information computes
     from the written table (every valid row; its state read back from the CSV)."""
@@ -146,9 +155,7 @@ def test_joint_recheck_gap_doubles_until_a_search_wins(tmp_path, builtin_tool, v
     gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
     calls, now = [], []
 
-    def mask(i):
-        now.append(i)
-        return ms[i]
+    mask = _recording(ms, now)
 
     def recheck(renderer, model, camera, mask, win, Ks, obs, T, q, ccfg):
         frame = now[-1]
@@ -324,9 +331,7 @@ def test_the_frame_after_a_suspect_one_also_starts_from_the_good_state_before_it
     gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
     now, alts, fits = [], {}, []
 
-    def mask(i):
-        now.append(i)
-        return ms[i]
+    mask = _recording(ms, now)
 
     suspect, one, refine_lm = trk._suspect, trk._one, trk.refine_lm
     monkeypatch.setattr(trk, "_suspect", lambda cfg, usual: 1e-12 if now[-1] == 5 else suspect(cfg, usual))
@@ -375,9 +380,7 @@ def test_a_reinitialisation_that_jumps_right_after_a_tracked_frame_is_lost(tmp_p
     gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
     now = []
 
-    def mask(i):
-        now.append(i)
-        return ms[i]
+    mask = _recording(ms, now)
 
     suspect = trk._suspect
     monkeypatch.setattr(trk, "_suspect", lambda cfg, usual: 1e-12 if now[-1] in (5, 6) else suspect(cfg, usual))
@@ -552,9 +555,7 @@ def test_a_suspect_fit_while_the_priors_wait_is_also_fitted_held(tmp_path, built
     ms = MaskSource(paths["masks"])
     now, calls = [], []
 
-    def mask(i):
-        now.append(i)
-        return ms[i]
+    mask = _recording(ms, now)
 
     one = trk._one
 
@@ -608,9 +609,7 @@ def test_a_costly_first_search_is_confirmed_a_few_frames_later(tmp_path, builtin
     gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
     now, calls = [], []
 
-    def mask(i):
-        now.append(i)
-        return ms[i]
+    mask = _recording(ms, now)
 
     def coarse(*a, **k):           # first the twin, then the truth of the frame asked
         calls.append(now[-1])

@@ -219,6 +219,12 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
     it = read_ahead(frames, prepare, cfg.read_ahead)
 
+    def fit_back(frames_back, last, last_vel):
+        """The held rows of ``frames_back`` fitted again backward from ``last`` (:func:`_backfill`), with the
+        priors of this video's recent fits."""
+        _backfill(renderer, model, camera, frames_back, pending, last, last_vel, cfg, stage, fine, mode,
+                  _held(cfg, float(np.median(recent))) if recent else cfg)
+
     def flush():
         """Write the held rows, with their information's standard deviations (and keep the information)."""
         nonlocal pending
@@ -374,9 +380,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                                 and cfg.method == "lm"):
                             # re-initialised again right after frames that tracked: they followed the basin
                             # this search left, and are fitted again backward from its state
-                            _backfill(renderer, model, camera, back + [(len(pending), idx, m)], pending, (T, q),
-                                      None, cfg, stage, fine, mode,
-                                      _held(cfg, float(np.median(recent))) if recent else cfg)
+                            fit_back(back + [(len(pending), idx, m)], (T, q), None)
                         back = None              # lost, or re-initialised again: it starts over
                 if status == "reinitialised" and cfg.backfill > 0 and cfg.method == "lm" and T is not None:
                     back = [(len(pending), idx, m)]
@@ -411,8 +415,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     prev, vel, search = twin["prev"], twin["vel"], twin["search"]
                 twin = None
             if twin is None and back is not None and len(back) > cfg.backfill and back[-1][1] == prev_ok:
-                _backfill(renderer, model, camera, back, pending, prev, vel, cfg, stage, fine, mode,
-                          _held(cfg, float(np.median(recent))) if recent else cfg)
+                fit_back(back, prev, vel)
                 back = None
             if twin is None and back is None:
                 flush()
@@ -658,11 +661,13 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 # there are any: noisy masks cost more, and a re-initialisation there is a coin toss)
                 suspect = _suspect(cfg, usual_cost)
                 far = tracked[3] > cfg.lost_factor * suspect
-                if cfg.method != "lm" or tracked[3] <= suspect or glitch_ok or ((suspect_ok or not allow_recheck)
-                                                                                and not far):
-                    if not (confirm and cfg.method == "lm" and tracked[3] > cfg.max_cost):
-                        return (*tracked, False, search_out)
-                    confirming = True        # the search runs for the confirmation alone
+                stays = (cfg.method != "lm" or tracked[3] <= suspect or glitch_ok
+                         or ((suspect_ok or not allow_recheck) and not far))
+                # a fit that stays runs the search all the same where it confirms a costly re-initialisation
+                confirming = stays and confirm and cfg.method == "lm" and tracked[3] > cfg.max_cost
+                if stays and not confirming:
+                    return (*tracked, False, search_out)
+                if confirming:
                     stage["n_confirm"] = stage.get("n_confirm", 0) + 1
         except (RefineError, ValueError):
             pass
