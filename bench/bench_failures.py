@@ -26,7 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from surgipose.camera_io import load_camera
 from surgipose.crop import make_views
-from surgipose.evaluate import WITHIN_DEG, WITHIN_MM, per_frame_errors
+from surgipose.evaluate import WITHIN_DEG, WITHIN_MM, per_frame_errors, within_frames
 from surgipose.masks import MaskSource
 from surgipose.render.mesh import MeshRenderer
 from surgipose.table import read_csv
@@ -64,12 +64,13 @@ def main():
     row = {int(f): k for k, f in enumerate(est.frame)}
     gt_row = {int(f): k for k, f in enumerate(gt.frame)}
     has_sd = "yaw_sd" in est.extras
+    within = within_frames(pf)
     out = {c: [] for c in CLASSES}
     n = 0
     for k, f in enumerate(pf["frame"]):
         f = int(f)
         n += 1
-        if pf["valid"][k] and pf["pos_err_mm"][k] <= WITHIN_MM and pf["rot_err_deg"][k] <= WITHIN_DEG:
+        if within[k]:
             continue
         m = usable_mask(ms[f], cfg)
         j = row.get(f)

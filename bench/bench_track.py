@@ -16,7 +16,7 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from surgipose.camera import Camera
-from surgipose.evaluate import WITHIN_DEG, WITHIN_MM, evaluate, per_frame_errors
+from surgipose.evaluate import evaluate, per_frame_errors, within_frames
 from surgipose.masks import MaskSource
 from surgipose.render.fit import get_primitives
 from surgipose.render.primitives import PrimitiveRenderer
@@ -130,12 +130,13 @@ def _sd_frames(est, gt, model) -> list:
         return []
     pf = per_frame_errors(est, gt, model=model)
     row = {int(f): k for k, f in enumerate(est.frame)}
+    within, twins = within_frames(pf), within_frames(pf, twin=True)
     out = []
     for k, f in enumerate(pf["frame"]):
         if not pf["valid"][k]:
             continue
-        fail = not (pf["pos_err_mm"][k] <= WITHIN_MM and pf["rot_err_deg"][k] <= WITHIN_DEG)
-        twin = fail and pf["twin_pos_err_mm"][k] <= WITHIN_MM and pf["twin_rot_err_deg"][k] <= WITHIN_DEG
+        fail = not within[k]
+        twin = fail and bool(twins[k])
         j = row[int(f)]
         out.append((fail, twin, np.degrees(float(est.extras["yaw_sd"][j])), np.degrees(float(est.extras["jaw_sd"][j]))))
     return out

@@ -469,3 +469,18 @@ def test_roll_twin_estimates_are_counted_as_twins_not_within(builtin_tool, gt_st
     assert r["twin_5mm_5deg_count"] == 15 and r["twin_5mm_5deg_fraction"] == pytest.approx(15 / N)
     self_r = evaluate(gt, gt, builtin_tool)
     assert self_r["twin_5mm_5deg_count"] == 0              # within the truth is never also counted as a twin
+
+
+def test_within_frames_needs_a_valid_estimate_within_both_thresholds():
+    """The per-frame rule behind within_5mm_5deg and twin_5mm_5deg (and the benches' failing frames): a
+    frame counts only where the estimate is valid and both its tip and tool-tip-frame errors are within
+    the thresholds (exactly on a threshold counts; NaN never does); the twin rule reads the twin's errors."""
+    from surgipose.evaluate import WITHIN_DEG, WITHIN_MM, within_frames
+
+    pf = {"valid": np.array([True, True, True, True, False, True]),
+          "pos_err_mm": np.array([1.0, WITHIN_MM, 6.0, np.nan, 1.0, 1.0]),
+          "rot_err_deg": np.array([1.0, WITHIN_DEG, 1.0, 1.0, 1.0, 179.0]),
+          "twin_pos_err_mm": np.array([1.0, 9.0, 9.0, 9.0, 1.0, 1.0]),
+          "twin_rot_err_deg": np.array([179.0, 179.0, 179.0, 179.0, 1.0, 1.0])}
+    np.testing.assert_array_equal(within_frames(pf), [True, True, False, False, False, False])
+    np.testing.assert_array_equal(within_frames(pf, twin=True), [False, False, False, False, False, True])

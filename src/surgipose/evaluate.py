@@ -232,6 +232,14 @@ def _stats(x: np.ndarray, prefix: str, unit: str, which=("mean", "median", "p95"
     return out
 
 
+def within_frames(pf: dict, twin: bool = False) -> np.ndarray:
+    """Per frame of :func:`per_frame_errors`' ``pf``: a valid estimate within ``WITHIN_MM`` of the tool tip
+    and ``WITHIN_DEG`` of the tool-tip frame (``twin``: of the truth's 180-degree roll twin instead)."""
+    p, r = ("twin_pos_err_mm", "twin_rot_err_deg") if twin else ("pos_err_mm", "rot_err_deg")
+    return (pf["valid"] & (np.nan_to_num(pf[p], nan=np.inf) <= WITHIN_MM)
+            & (np.nan_to_num(pf[r], nan=np.inf) <= WITHIN_DEG))
+
+
 def summarize(pf: dict) -> dict:
     """Aggregate :func:`per_frame_errors` into the metrics dictionary (JSON-ready, units in the keys)."""
     n = len(pf["frame"])
@@ -267,12 +275,10 @@ def summarize(pf: dict) -> dict:
         r[f"{name}_mae_deg"] = _f(a.mean()) if nv else None
         r[f"{name}_median_deg"] = _f(np.median(a)) if nv else None
         r[f"{name}_mean_signed_deg"] = _f(pf["joint_err_deg"][valid, k].mean()) if nv else None
-    within = valid & (np.nan_to_num(e, nan=np.inf) <= WITHIN_MM) & \
-        (np.nan_to_num(pf["rot_err_deg"], nan=np.inf) <= WITHIN_DEG)
+    within = within_frames(pf)
     r["within_5mm_5deg_count"] = int(within.sum())
     r["within_5mm_5deg_fraction"] = frac(int(within.sum()))
-    twin = valid & ~within & (np.nan_to_num(pf["twin_pos_err_mm"], nan=np.inf) <= WITHIN_MM) & \
-        (np.nan_to_num(pf["twin_rot_err_deg"], nan=np.inf) <= WITHIN_DEG)
+    twin = ~within & within_frames(pf, twin=True)
     r["twin_5mm_5deg_count"] = int(twin.sum())
     r["twin_5mm_5deg_fraction"] = frac(int(twin.sum()))
     add = pf["add_mm"]
