@@ -126,6 +126,38 @@ def test_folder_problems(tmp_path):
     assert bad.mask is None and "unreadable mask file" in bad.reason
 
 
+def test_numbering_checked_against_the_video(tmp_path):
+    def folder(name, numbers):
+        d = tmp_path / name
+        d.mkdir()
+        for n in numbers:
+            Image.fromarray(np.full((4, 4), 255, np.uint8)).save(d / f"{n:05d}.png")
+        return d
+
+    zero = folder("zero", range(5))
+    assert MaskSource(zero).check_numbering(5) is None
+    assert MaskSource(zero).check_numbering(None) is None and MaskSource(zero).check_numbering(-1) is None
+    assert MaskSource(zero).check_numbering(8) is None            # masks missing at the end: no_mask frames
+    # numbered from 1 (ffmpeg): every frame would take the next frame's mask
+    one = folder("one", range(1, 6))
+    with pytest.raises(MaskError, match=r"one: masks are numbered 1\.\.5 but the video's frames are 0\.\.4 .*"
+                                        r"numbered from 1\? pass --mask-index-offset 1"):
+        MaskSource(one).check_numbering(5)
+    assert MaskSource(one, index_offset=1).check_numbering(5) is None
+    # a gap at frame 0 with every mask inside the video is a real missing mask
+    assert MaskSource(one).check_numbering(6) is None
+    # frame 0 present, some masks past the end: used up to the last frame, and said
+    extra = folder("extra", range(7))
+    note = MaskSource(extra).check_numbering(5)
+    assert "2 mask file(s) past the video's last frame 4 are not used (first: 00005.png)" in note
+    # none on the video's frames
+    far = folder("far", range(100, 103))
+    with pytest.raises(MaskError, match=r"numbered 100\.\.102 .* no mask is used"):
+        MaskSource(far).check_numbering(50)
+    with pytest.raises(MaskError, match=r"frames 99\.\.101 after --mask-index-offset 1"):
+        MaskSource(far, index_offset=1).check_numbering(50)
+
+
 def test_fill_small_holes_fills_enclosed_specks_only():
     from surgipose.masks import fill_small_holes
 

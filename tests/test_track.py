@@ -812,6 +812,50 @@ def test_track_cli_occlusion_wrong_mask_and_truncated_video(tmp_path, builtin_to
         assert np.isfinite(k.T_camera_tooltip).all()
 
 
+def test_track_cli_mask_id_and_index_offset(tmp_path, video, capsys):
+    """A SAM 2-style folder: one palette PNG per frame holding two instruments' ids, numbered from 1.
+    ``--mask-id 2 --mask-index-offset 1`` tracks the same rows as the plain masks; without either the
+    run stops before tracking with one line naming the option."""
+    from PIL import Image
+
+    from surgipose.cli import main
+    from surgipose.masks import MaskSource
+    from surgipose.table import read_csv
+
+    cam, paths = video
+    ms = MaskSource(paths["masks"])
+    multi = tmp_path / "sam2"
+    multi.mkdir()
+    for i in ms.frames:
+        ids = np.where(ms[i], 2, 0).astype(np.uint8)
+        ids[-30:, :40] = 1                        # another instrument in the corner
+        im = Image.fromarray(ids, "P")
+        im.putpalette([0, 0, 0, 255, 0, 0, 0, 255, 0] + [0] * (3 * 253))
+        im.save(multi / f"{i + 1:05d}.png")
+    base = ["track", str(paths["video"]), "--camera", str(paths["camera"]), "--out", None, "--no-overlay",
+            "--smooth", "0", "--max-frames", "3"]
+
+    def run(out, masks, *extra):
+        a = list(base)
+        a[a.index(None)] = str(tmp_path / out)
+        return main(a + ["--masks", str(masks), *extra])
+
+    assert run("plain", paths["masks"]) == 0
+    assert run("ids", multi, "--mask-id", "2", "--mask-index-offset", "1") == 0
+    a, b = read_csv(tmp_path / "plain" / "kinematics.csv"), read_csv(tmp_path / "ids" / "kinematics.csv")
+    assert len(a) == len(b) == 3
+    np.testing.assert_array_equal(a.T_camera_tooltip, b.T_camera_tooltip)
+    np.testing.assert_array_equal(a.q, b.q)
+    capsys.readouterr()
+    assert run("no_offset", multi, "--mask-id", "2") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--mask-index-offset 1" in err[0] and not (tmp_path / "no_offset").exists()
+    assert run("no_id", multi, "--mask-index-offset", "1") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "several instance ids (1, 2)" in err[0] and "--mask-id" in err[0]
+    assert not (tmp_path / "no_id").exists()
+
+
 def test_track_cli_resumed_run_smooths_with_every_rows_information(tmp_path, builtin_tool, video):
     """The smoother's information comes from the tracker for the rows it fits and is computed from
     the masks for the rows an earlier, interrupted run wrote: the resumed run's smoothed table is

@@ -137,6 +137,30 @@ class MaskSource:
     def path(self, frame_index: int) -> Path | None:
         return self.files.get(int(frame_index))
 
+    def check_numbering(self, n_frames: int | None) -> str | None:
+        """Check the folder's numbering against a video of ``n_frames`` frames (0-based; None or 0:
+        unknown, nothing to check).  Raises :class:`MaskError` where no mask falls on the video's frames,
+        or where frame 0 has none but a mask lies past the last frame (a folder numbered from 1 or
+        later, as ``ffmpeg -i video %05d.png`` writes: every frame would be fitted to the next frame's
+        mask).  Returns a warning when some masks lie past the last frame (they are not used), else None."""
+        if not n_frames or n_frames <= 0:
+            return None
+        n = int(n_frames)
+        lo, hi = min(self.files), max(self.files)
+        past = [i for i in self.files if i >= n]
+        numbered = f"masks are numbered {lo + self.index_offset}..{hi + self.index_offset}" + (
+            f" (frames {lo}..{hi} after --mask-index-offset {self.index_offset})" if self.index_offset else "")
+        if len(past) == len(self.files):
+            raise MaskError(f"{self.folder}: {numbered} but the video's frames are 0..{n - 1}: no mask is used")
+        if past and 0 not in self.files:
+            raise MaskError(f"{self.folder}: {numbered} but the video's frames are 0..{n - 1} (no mask for frame 0, "
+                            f"{len(past)} past frame {n - 1}): numbered from {lo + self.index_offset}? pass "
+                            f"--mask-index-offset {lo + self.index_offset}")
+        if past:
+            return (f"{self.folder}: {len(past)} mask file(s) past the video's last frame {n - 1} are not used "
+                    f"(first: {self.files[min(past)].name})")
+        return None
+
     # ------------------------------------------------------------------ reading
     def mask(self, frame_index: int) -> MaskLookup:
         """``(bool array (H, W), '')`` or ``(None, reason)``."""

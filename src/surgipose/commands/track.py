@@ -24,6 +24,12 @@ def register(sub):
     p.add_argument("video")
     p.add_argument("--camera", required=True, help="ROS camera_info / OpenCV / plain YAML or JSON intrinsics")
     p.add_argument("--masks", required=True, help="folder of per-frame tool masks (frame-numbered names)")
+    p.add_argument("--mask-id", metavar="ID",
+                   help="the tool's instance id in the mask files (multi-object id or palette PNGs, e.g. SAM 2's: "
+                        "1, 2, ...), or its colour R,G,B in colour masks; default: any non-zero pixel")
+    p.add_argument("--mask-index-offset", type=int, default=0, metavar="N",
+                   help="subtract N from each mask file's frame number (1: masks numbered from 1, as ffmpeg "
+                        "writes them); video frames count from 0")
     p.add_argument("--tool", default="builtin", help="URDF path or 'builtin'")
     p.add_argument("--out", required=True)
     p.add_argument("--max-frames", type=int, default=None)
@@ -91,7 +97,13 @@ def run_track(args):
     info = probe(args.video)
     if (info.width, info.height) != (cam.width, cam.height):
         raise SurgiposeError(f"{args.camera}: camera is {cam.width}x{cam.height} but {args.video} is {info.width}x{info.height}")
-    masks = MaskSource(args.masks, size=(cam.width, cam.height))
+    masks = MaskSource(args.masks, getattr(args, "mask_id", None), size=(cam.width, cam.height),
+                       index_offset=getattr(args, "mask_index_offset", 0))
+    note = masks.check_numbering(info.n_frames)
+    if note:
+        print(f"warning: {note}", file=sys.stderr)
+    # the first mask read now: a folder that needs --mask-id (several ids) stops before any output is written
+    masks.mask(next(i for i in masks.frames if info.n_frames <= 0 or i < info.n_frames))
     model, renderer, fine = _tracker(args.tool, args.refine_renderer)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
