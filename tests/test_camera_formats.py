@@ -29,6 +29,9 @@ def test_ros_camera_info(tmp_path):
     p = write_ros_camera_info(_cam(), tmp_path / "left.yaml")
     _same(load_camera(p))
     np.testing.assert_allclose(load_camera(p, rectified=True).K, K)       # P = [K | 0]
+    from surgipose.camera_io import is_stereo
+
+    assert not is_stereo(p)          # one camera: `track --stereo` uses it as it is
 
 
 def test_ros2_camera_info_dump(tmp_path):
@@ -132,6 +135,9 @@ def test_real_opencv_xml_from_the_2016_tool_tracking_data():
                                            0.001001121490976874, 0.0])
     right = load_camera(p, camera="right")
     assert right.fx == pytest.approx(846.53089466434074)
+    from surgipose.camera_io import is_stereo
+
+    assert is_stereo(p)
 
 
 # ----------------------------------------------------------------------------- hand-eye

@@ -694,6 +694,15 @@ def test_frames_without_rgb_when_nothing_reads_colour(video):
         np.testing.assert_array_equal(image_of(lazy[k][1]), full[k][1])
         assert image_of(lazy[k][1]) is image_of(lazy[k][1])        # made once
     assert image_of(None) is None and image_of(full[0][1]) is full[0][1]
+    from surgipose.videoread import VideoError, probe, stereo_half
+
+    info = probe(paths["video"])             # 320 wide: as a side-by-side video, halves of 160
+    assert stereo_half(info, "left") == (0, 0, 160, 240) and stereo_half(info, "right") == (160, 0, 160, 240)
+    for rgb in (True, "lazy"):
+        half = list(iter_frames(paths["video"], 0, 2, rgb=rgb, region=stereo_half(info, "right")))
+        np.testing.assert_array_equal(image_of(half[1][1]), full[1][1][:, 160:])
+    with pytest.raises(VideoError, match="odd width"):
+        stereo_half(replace(info, width=321), "left")
     cfg = TrackConfig()
     assert not cfg.needs_rgb          # the default fits silhouettes (track's CLI then skips the conversion)
     assert TrackConfig(method="adam").needs_rgb and TrackConfig(coarse=replace(cfg.coarse, mode="paper")).needs_rgb
@@ -854,6 +863,54 @@ def test_track_cli_mask_id_and_index_offset(tmp_path, video, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "several instance ids (1, 2)" in err[0] and "--mask-id" in err[0]
     assert not (tmp_path / "no_id").exists()
+
+
+def test_track_cli_one_half_of_a_side_by_side_stereo_video(tmp_path, video, capsys):
+    """``--stereo right`` tracks the right half of a side-by-side video with the right camera of a stereo
+    calibration file: the rows of the mono video; the overlay is the half's size. Without ``--stereo``
+    the size mismatch says what to pass."""
+    import av
+    import cv2
+
+    from surgipose.cli import main
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames, probe
+
+    cam, paths = video
+    sbs = tmp_path / "sbs.mp4"
+    with av.open(str(sbs), "w") as out:
+        s = out.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = 2 * cam.width, cam.height, "yuv420p"
+        s.options = {"crf": "0"}                  # lossless: the right half carries the mono video's pixels
+        for _, f, _ in iter_frames(paths["video"], 0, 4):
+            for pk in s.encode(av.VideoFrame.from_ndarray(np.hstack([f[:, ::-1], f]), format="rgb24")):
+                out.mux(pk)
+        for pk in s.encode():
+            out.mux(pk)
+    stereo = tmp_path / "stereo.yaml"             # OpenCV stereo calibration: the left camera is another one
+    fs = cv2.FileStorage(str(stereo), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", cam.width)
+    fs.write("image_height", cam.height)
+    fs.write("M1", np.array([[700.0, 0, 150], [0, 700, 110], [0, 0, 1]]))
+    fs.write("D1", np.zeros((1, 5)))
+    fs.write("M2", cam.K)
+    fs.write("D2", np.zeros((1, 5)))
+    fs.release()
+    common = ["--masks", str(paths["masks"]), "--smooth", "0", "--max-frames", "3"]
+    assert main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--out", str(tmp_path / "mono"),
+                 "--no-overlay"] + common) == 0
+    capsys.readouterr()
+    assert main(["track", str(sbs), "--camera", str(paths["camera"]), "--out", str(tmp_path / "x")] + common) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "640x240" in err[0] and "--stereo left or --stereo right" in err[0]
+    assert main(["track", str(sbs), "--camera", str(stereo), "--stereo", "right", "--out", str(tmp_path / "r")]
+                + common) == 0
+    a, b = read_csv(tmp_path / "mono" / "kinematics.csv"), read_csv(tmp_path / "r" / "kinematics.csv")
+    assert list(a.extras["status"]) == list(b.extras["status"]) and len(b) == 3
+    np.testing.assert_allclose(b.T_camera_tooltip[:, :3, 3], a.T_camera_tooltip[:, :3, 3], atol=2e-4)
+    np.testing.assert_allclose(b.q, a.q, atol=0.02)
+    ov = probe(tmp_path / "r" / "overlay.mp4")
+    assert (ov.width, ov.height) == (cam.width, cam.height)
 
 
 def test_track_cli_resumed_run_smooths_with_every_rows_information(tmp_path, builtin_tool, video):

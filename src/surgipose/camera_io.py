@@ -247,6 +247,13 @@ def read_camera_mapping(path: str | os.PathLike) -> dict:
     return doc
 
 
+def is_stereo(path: str | os.PathLike) -> bool:
+    """Whether a camera file holds a stereo pair (``M1``/``M2``, ``K1``/``K2``, ...: ``load_camera(camera=...)``
+    picks a side)."""
+    doc = read_camera_mapping(path)
+    return any(_first(doc, keys, "2")[0] is not None for keys in (K_KEYS, P_KEYS))
+
+
 def load_camera(path: str | os.PathLike, *, rectified: bool = False, camera: str | None = None,
                 width: int | None = None, height: int | None = None) -> Camera:
     """Camera from any supported file (see the module doc); ``width``/``height`` fill a missing size."""

@@ -15,10 +15,12 @@ from .table import KinematicsTable
 STATUS_BGR = {"tracked": (0, 220, 0), "reinitialised": (0, 200, 255), "lost": (0, 0, 255), "no_mask": (160, 160, 160)}
 
 
-def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera, out_path, progress=None) -> Path:
+def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera, out_path, progress=None,
+                  region: tuple[int, int, int, int] | None = None) -> Path:
     """Re-decode ``video`` and draw each frame's estimate; written to a temp file, then renamed.
     ``camera`` is the video's own (with its distortion): the estimate lives in undistorted geometry
-    (same K), so its contour and axes are mapped through the distortion onto the raw frames."""
+    (same K), so its contour and axes are mapped through the distortion onto the raw frames.
+    ``region``: the part of each frame the estimate belongs to (``iter_frames``; e.g. one stereo half)."""
     import av
     import cv2
 
@@ -38,7 +40,7 @@ def write_overlay(video, table: KinematicsTable, model, renderer, camera: Camera
     s.width, s.height, s.pix_fmt = camera.width - camera.width % 2, camera.height - camera.height % 2, "yuv420p"
     s.options = {"preset": "veryfast", "crf": "23"}    # a preview: x264's default preset takes 3x longer
     try:
-        for idx, rgb, _ in iter_frames(video):
+        for idx, rgb, _ in iter_frames(video, region=region):
             img = np.require(rgb, np.uint8, ['C', 'W'])           # drawn on in RGB (colours below are BGR)
             i = rows.get(idx)
             label, col = "no estimate", (160, 160, 160)

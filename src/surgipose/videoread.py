@@ -79,11 +79,28 @@ def image_of(x):
     return x() if isinstance(x, LazyImage) else x
 
 
+def stereo_half(info: VideoInfo, side: str) -> tuple[int, int, int, int]:
+    """``(x0, y0, w, h)`` of the ``side`` ('left' or 'right') half of a side-by-side stereo video."""
+    if side not in ("left", "right"):
+        raise VideoError(f"stereo side must be 'left' or 'right', not '{side}'")
+    if info.width % 2:
+        raise VideoError(f"{info.path}: {info.width}x{info.height} has an odd width: not a side-by-side stereo video")
+    w = info.width // 2
+    return (0 if side == "left" else w, 0, w, info.height)
+
+
 def iter_frames(path: str | os.PathLike, start: int = 0, stop: int | None = None,
-                rgb: bool | str = True) -> Iterator[tuple[int, np.ndarray | LazyImage | None, float]]:
+                rgb: bool | str = True, region: tuple[int, int, int, int] | None = None
+                ) -> Iterator[tuple[int, np.ndarray | LazyImage | None, float]]:
     """Yield ``(index, rgb, time_s)`` for frames ``start <= index < stop``, decoding in order
     (``rgb=False``: every frame is still decoded, which finds damage and the frame count, but the
-    image is None; ``rgb="lazy"``: a :class:`LazyImage` that converts the decoded frame on call)."""
+    image is None; ``rgb="lazy"``: a :class:`LazyImage` that converts the decoded frame on call).
+    ``region``: ``(x0, y0, w, h)``, only that part of each frame (e.g. :func:`stereo_half`)."""
+    if region is not None:
+        x0, y0, w, h = (int(v) for v in region)
+        crop = lambda a: np.ascontiguousarray(a[y0:y0 + h, x0:x0 + w])
+    else:
+        crop = lambda a: a
     c = _open(path)
     try:
         s = c.streams.video[0]
@@ -104,9 +121,9 @@ def iter_frames(path: str | os.PathLike, start: int = 0, stop: int | None = None
                 continue
             t = fr.pts * tb if fr.pts is not None and tb else i / fps
             if rgb == "lazy":
-                img = LazyImage(lambda fr=fr: fr.to_ndarray(format="rgb24"))
+                img = LazyImage(lambda fr=fr: crop(fr.to_ndarray(format="rgb24")))
             else:
-                img = fr.to_ndarray(format="rgb24") if rgb else None
+                img = crop(fr.to_ndarray(format="rgb24")) if rgb else None
             yield i, img, float(t)
     finally:
         c.close()

@@ -30,6 +30,12 @@ def register(sub):
     p.add_argument("--mask-index-offset", type=int, default=0, metavar="N",
                    help="subtract N from each mask file's frame number (1: masks numbered from 1, as ffmpeg "
                         "writes them); video frames count from 0")
+    p.add_argument("--stereo", choices=["left", "right"],
+                   help="VIDEO is side-by-side stereo (the left and right images side by side in each frame, as "
+                        "da Vinci recorders write them): track this half; a stereo calibration file (M1/M2, "
+                        "K1/K2) gives this side's camera; masks are the half's size")
+    p.add_argument("--rectified", action="store_true",
+                   help="the video is rectified: the camera file's projection matrix P is the camera (no distortion)")
     p.add_argument("--tool", default="builtin", help="URDF path or 'builtin'")
     p.add_argument("--out", required=True)
     p.add_argument("--max-frames", type=int, default=None)
@@ -79,13 +85,13 @@ def _undistorted_mask(cam, m):
 def run_track(args):
     from tqdm import tqdm
 
-    from ..camera_io import load_camera
+    from ..camera_io import is_stereo, load_camera
     from ..errors import SurgiposeError
     from ..masks import MaskSource
     from ..smooth import SmoothConfig
     from ..table import read_csv
     from ..track import TrackConfig, track_frames
-    from ..videoread import iter_frames, probe
+    from ..videoread import iter_frames, probe, stereo_half
 
     smooth = getattr(args, "smooth", 0)
     try:
@@ -93,10 +99,17 @@ def run_track(args):
                       if smooth else None)                            # checked before the long run
     except ValueError as e:
         raise SurgiposeError(f"--smooth {smooth}: {e} (0: off)") from None
-    cam = load_camera(args.camera)
+    side = getattr(args, "stereo", None)
+    cam = load_camera(args.camera, camera=side if side and is_stereo(args.camera) else None,
+                      rectified=getattr(args, "rectified", False))
     info = probe(args.video)
-    if (info.width, info.height) != (cam.width, cam.height):
-        raise SurgiposeError(f"{args.camera}: camera is {cam.width}x{cam.height} but {args.video} is {info.width}x{info.height}")
+    region = stereo_half(info, side) if side else None      # the part of each frame that is tracked
+    vw, vh = (region[2], region[3]) if region else (info.width, info.height)
+    if (vw, vh) != (cam.width, cam.height):
+        what = f"the {side} half of {args.video}" if side else args.video
+        hint = (" (side-by-side stereo? pass --stereo left or --stereo right)"
+                if not side and (info.width, info.height) == (2 * cam.width, cam.height) else "")
+        raise SurgiposeError(f"{args.camera}: camera is {cam.width}x{cam.height} but {what} is {vw}x{vh}{hint}")
     masks = MaskSource(args.masks, getattr(args, "mask_id", None), size=(cam.width, cam.height),
                        index_offset=getattr(args, "mask_index_offset", 0))
     note = masks.check_numbering(info.n_frames)
@@ -117,7 +130,7 @@ def run_track(args):
     # the information smoother's input, made by the tracker from its own crops as it writes each row
     info = {} if smooth_cfg is not None and smooth_cfg.window > 1 and smooth_cfg.method == "information" else None
     summary = track_frames(renderer, model, cam.undistorted(),
-                           ((i, _undistorted_image(cam, f), t) for i, f, t in iter_frames(args.video, 0, args.max_frames, rgb=rgb)),
+                           ((i, _undistorted_image(cam, f), t) for i, f, t in iter_frames(args.video, 0, args.max_frames, rgb=rgb, region=region)),
                            lambda i: _undistorted_mask(cam, masks[i]),
                            out / "kinematics.csv", cfg, resume=args.resume, progress=bar, fine=fine,
                            information=info)
@@ -125,7 +138,7 @@ def run_track(args):
     # the tracking stages (decode ... write); the smoother's information is timed on its own
     t_info = summary["seconds_per_stage"].get("information", 0.0)
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
-                   refine_renderer=args.refine_renderer,
+                   refine_renderer=args.refine_renderer, stereo=side,
                    seconds_tracking=time.perf_counter() - t0 - t_info)
     expected = min(n, args.max_frames) if n and args.max_frames else n
     done = len(read_csv(out / "kinematics.csv")) if (out / "kinematics.csv").is_file() else 0
@@ -169,7 +182,7 @@ def run_track(args):
     if not getattr(args, "no_overlay", False):
         t1 = time.perf_counter()
         bar = tqdm(total=len(table), unit="frame", desc="overlay")
-        write_overlay(args.video, table, model, fine or renderer, cam, out / "overlay.mp4", progress=bar)
+        write_overlay(args.video, table, model, fine or renderer, cam, out / "overlay.mp4", progress=bar, region=region)
         bar.close()
         summary["seconds_overlay"] = time.perf_counter() - t1
     tmp = out / "summary.json.tmp"
