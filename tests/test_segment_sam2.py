@@ -71,6 +71,21 @@ def test_chunked_propagation_writes_every_frame(files, tmp_path):
     assert meta["prompt"]["box"] == [8.0, 6.0, 40.0, 30.0] and meta["image_size"] == SIZE
 
 
+def test_one_half_of_a_side_by_side_video(files, tmp_path, capsys):
+    """``--stereo right``: SAM 2 sees the right half only (32 of the clip's 64 columns), the prompt is in
+    its pixels (x = 40 lies outside it) and the masks are its size."""
+    out = tmp_path / "m"
+    base = ["segment", str(files["video"]), "--checkpoint", str(files["present"]), "--stereo", "right",
+            "--out", str(out), "--image-size", str(SIZE), "--device", "cpu"]
+    rc, o, e = _cli(base + ["--box", "8,6,40,30"], capsys)
+    assert rc == 2 and "lies outside the 32x48 image" in e.splitlines()[-1] and not out.exists()
+    rc, o, e = _cli(base + ["--box", "4,6,20,30"], capsys)
+    assert rc == 0, e
+    src = MaskSource(out, size=(32, 48))
+    assert src.frames == list(range(8)) and all(src.mask(i).mask.shape == (48, 32) for i in range(8))
+    assert json.loads((out / "segment.json").read_text())["region"] == [32, 0, 32, 48]
+
+
 def _cli(argv, capsys):
     rc = main(argv)
     cap = capsys.readouterr()

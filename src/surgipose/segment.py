@@ -236,15 +236,18 @@ def _write_mask(out_dir: Path, frame: int, mask: np.ndarray) -> None:
 
 def segment_video(video: str | os.PathLike, predictor, prompt: Prompt, out_dir: str | os.PathLike,
                   frame: int = 0, chunk_size: int = 64, overwrite: bool = False, jpeg_quality: int = 95,
-                  log=None, checkpoint: str = "") -> SegmentResult:
-    """Propagate ``prompt`` (on ``frame``) through ``video``; write one PNG mask per frame."""
+                  log=None, checkpoint: str = "", region: tuple[int, int, int, int] | None = None) -> SegmentResult:
+    """Propagate ``prompt`` (on ``frame``) through ``video``; write one PNG mask per frame.
+    ``region``: ``(x0, y0, w, h)``, segment only that part of each frame (e.g. one half of a side-by-side
+    stereo video, :func:`~surgipose.videoread.stereo_half`); the prompt and the masks are in its pixels."""
     import torch
     from PIL import Image
 
     t0 = time.time()
     log = log or (lambda msg: None)
     info = probe(video)
-    prompt.check_inside(info.width, info.height)
+    W, H = (int(region[2]), int(region[3])) if region is not None else (info.width, info.height)
+    prompt.check_inside(W, H)
     if chunk_size < 2:
         raise SegmentError(f"--chunk {chunk_size}: must be at least 2")
     if frame < 0 or (info.n_frames > 0 and frame >= info.n_frames):
@@ -266,7 +269,7 @@ def segment_video(video: str | os.PathLike, predictor, prompt: Prompt, out_dir: 
         cache.mkdir()
         n = 0
         try:
-            for i, rgb, _t in iter_frames(video):
+            for i, rgb, _t in iter_frames(video, region=region):
                 Image.fromarray(rgb).save(cache / f"{i}.jpg", quality=jpeg_quality)
                 n = i + 1
         except VideoError:
@@ -277,7 +280,7 @@ def segment_video(video: str | os.PathLike, predictor, prompt: Prompt, out_dir: 
             raise SegmentError(f"{video}: no frames")
         if not 0 <= frame < n:
             raise SegmentError(f"--frame {frame}: the video has frames 0..{n - 1}")
-        log(f"decoded {n} frames ({info.width}x{info.height}); prompt on frame {frame}")
+        log(f"decoded {n} frames ({W}x{H}); prompt on frame {frame}")
 
         masks_area: dict[int, int] = {}
         chunks = 0
@@ -357,7 +360,8 @@ def segment_video(video: str | os.PathLike, predictor, prompt: Prompt, out_dir: 
     result = SegmentResult(str(out), n, len(masks_area), empty, frame, masks_area.get(frame, 0), chunks,
                            round(time.time() - t0, 3), getattr(predictor, "_surgipose_config", ""), str(checkpoint))
     meta = asdict(result)
-    meta.update(prompt=asdict(prompt), video=str(video), chunk_size=chunk_size, image_size=int(predictor.image_size),
+    meta.update(prompt=asdict(prompt), video=str(video), region=list(region) if region is not None else None,
+                chunk_size=chunk_size, image_size=int(predictor.image_size),
                 mask_format="PNG 0/255, <frame:06d>.png, frame = 0-based video frame index")
     (out / "segment.json").write_text(json.dumps(meta, indent=2))
     return result

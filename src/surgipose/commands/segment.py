@@ -18,6 +18,9 @@ def register(sub):
     p.add_argument("--point", action="append", default=[], help="x,y on the tool (repeatable)")
     p.add_argument("--negative", action="append", default=[], help="x,y not on the tool (repeatable)")
     p.add_argument("--frame", type=int, default=0, help="frame the prompt is on (default 0)")
+    p.add_argument("--stereo", choices=["left", "right"],
+                   help="VIDEO is side-by-side stereo: segment this half (prompt in the half's pixels; masks the "
+                        "half's size, for track --stereo)")
     p.add_argument("--out", required=True, help="masks folder")
     p.add_argument("--overwrite", action="store_true", help="replace masks already in --out")
     p.add_argument("--chunk", type=int, default=64, help="frames per chunk (memory bound; default 64)")
@@ -34,13 +37,14 @@ def run(args):
     def log(msg):
         print(msg, file=sys.stderr)
 
-    from ..videoread import probe
+    from ..videoread import probe, stereo_half
 
     info = probe(args.video)
-    prompt.check_inside(info.width, info.height)
+    region = stereo_half(info, args.stereo) if getattr(args, "stereo", None) else None
+    prompt.check_inside(*((region[2], region[3]) if region else (info.width, info.height)))
     predictor = build_predictor(args.checkpoint, args.config, device=args.device, image_size=args.image_size)
     res = segment_video(args.video, predictor, prompt, args.out, frame=args.frame, chunk_size=args.chunk,
-                        overwrite=args.overwrite, log=log, checkpoint=args.checkpoint)
+                        overwrite=args.overwrite, log=log, checkpoint=args.checkpoint, region=region)
     print(f"wrote {res.written} masks to {res.out_dir} ({len(res.empty_frames)} empty, {res.chunks} chunks, "
           f"{res.seconds:.1f} s)")
     return 0
