@@ -158,6 +158,31 @@ def test_numbering_checked_against_the_video(tmp_path):
         MaskSource(far, index_offset=1).check_numbering(50)
 
 
+def test_shaft_end_in_view_when_most_masks_reach_no_border():
+    from surgipose.masks import reaches_border, shaft_end_in_view
+
+    inside = np.zeros((48, 64), bool)
+    inside[10:30, 12:50] = True                  # a whole tool inside the image: its shaft ends in view
+    entering = inside.copy()
+    entering[15:25, :12] = True                  # its shaft enters from the left border
+    assert not reaches_border(inside) and reaches_border(entering)
+    assert reaches_border(np.pad(inside[10:30, 12:50], ((0, 28), (26, 0))))    # the bottom-right corner
+    edge = np.zeros((48, 64), bool)
+    edge[20, 1] = edge[21, 1] = True             # two stray pixels are not a shaft
+    assert not reaches_border(edge)
+    frames = list(range(15))                     # 15 masks: every one looked at
+    got = shaft_end_in_view(lambda i: inside if i % 3 else entering, frames)
+    assert got == (True, 10, 15)
+    assert shaft_end_in_view(lambda i: entering if i % 3 else inside, frames) == (False, 5, 15)
+    seen = []
+    shaft_end_in_view(lambda i: seen.append(i) or inside, list(range(100, 400)))
+    assert len(seen) == 15 and seen[0] == 100 and seen[-1] == 399     # spread over the whole video
+    tiny = np.zeros((48, 64), bool)
+    tiny[5:8, 5:8] = True                        # too few pixels to tell (and no mask): not looked at
+    assert shaft_end_in_view(lambda i: None if i % 2 else tiny, frames) == (False, 0, 0)
+    assert shaft_end_in_view(lambda i: inside, []) == (False, 0, 0)
+
+
 def test_fill_small_holes_fills_enclosed_specks_only():
     from surgipose.masks import fill_small_holes
 

@@ -623,3 +623,22 @@ def test_clipped_shaft_is_extended_to_the_spec_length():
     spec.shaft_length = None
     z0 = load_urdf(path, spec=spec).link_mesh("shaft_link").bounds[:, 2]
     assert -0.05 < z0[0] < -0.03
+    assert load_tool(str(path), shaft_length=None).link_mesh("shaft_link").bounds[0, 2] == pytest.approx(z0[0])
+    assert load_tool(str(path), shaft_length=0.12).link_mesh("shaft_link").bounds[0, 2] == pytest.approx(-0.12, abs=1e-4)
+
+
+def test_shaft_length_chosen_when_loading(builtin_tool, tmp_path):
+    """load_tool / load_urdf(shaft_length=...): the spec's length, another one (a shorter shaft mesh is
+    extended, a longer one kept), or the meshes as they are; the built-in tool's shaft is its model's."""
+    urdf = write_urdf(builtin_tool, tmp_path / "out")          # a 0.30 m shaft (the built-in's)
+    zmin = lambda m: m.link_mesh("shaft_link").bounds[0, 2]
+    assert zmin(load_urdf(urdf)) == pytest.approx(-0.30, abs=5e-3)
+    assert zmin(load_tool(str(urdf), shaft_length=0.5)) == pytest.approx(-0.5, abs=1e-4)
+    assert zmin(load_tool(str(urdf), shaft_length=0.1)) == pytest.approx(-0.30, abs=5e-3)
+    m = load_tool(str(urdf), shaft_length=None)
+    assert m.spec.shaft_length is None and zmin(m) == pytest.approx(-0.30, abs=5e-3)
+    with pytest.raises(ToolModelError, match="shaft length must be > 0"):
+        load_tool(str(urdf), shaft_length=-0.1)
+    with pytest.raises(ToolModelError, match="built-in tool's shaft"):
+        load_tool("builtin", shaft_length=0.4)
+    assert load_tool("builtin").name == builtin_tool.name

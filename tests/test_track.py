@@ -865,6 +865,19 @@ def test_track_cli_mask_id_and_index_offset(tmp_path, video, capsys):
     assert not (tmp_path / "no_id").exists()
 
 
+@pytest.mark.parametrize("value,msg", [("abc", "--shaft-length abc: expected metres > 0, auto, spec or mesh"),
+                                       ("-0.2", "--shaft-length -0.2: expected metres"),
+                                       ("0.4", "the built-in tool's shaft is part of its model")])
+def test_track_cli_rejects_a_bad_shaft_length_before_tracking(tmp_path, video, capsys, value, msg):
+    from surgipose.cli import main
+
+    cam, paths = video
+    rc = main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
+               "--out", str(tmp_path / "o"), "--shaft-length", value])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and msg in err[0] and not (tmp_path / "o").exists()
+
+
 def test_track_cli_one_half_of_a_side_by_side_stereo_video(tmp_path, video, capsys):
     """``--stereo right`` tracks the right half of a side-by-side video with the right camera of a stereo
     calibration file: the rows of the mono video; the overlay is the half's size. Without ``--stereo``
@@ -1285,3 +1298,72 @@ def test_reading_ahead_gives_the_same_rows(tmp_path, builtin_tool, video):
     np.testing.assert_array_equal(a.T_camera_shaft, b.T_camera_shaft)
     np.testing.assert_array_equal(a.q, b.q)
     assert summs[0]["seconds_per_stage"]["read_wait"] == 0.0 and summs[1]["seconds_per_stage"]["mask"] > 0.0
+
+
+@pytest.mark.slow
+def test_track_cli_renders_of_the_urdf_as_shipped_are_fitted_with_its_shaft(tmp_path):
+    """A render of dvrk_model's URDF as shipped (its 40 mm shaft piece, a wide view: the shaft's end is in
+    the image) is tracked with that shaft (``--shaft-length auto``); the 0.30 m shaft of the preset lost
+    it entirely (ADE 70 mm over 60 frames against 1.8 mm)."""
+    import json
+
+    from conftest import LND_2026, need_shared
+    from surgipose.cli import main
+    from surgipose.synth.video import render_video
+    from surgipose.table import read_csv
+    from surgipose.tool import load_tool
+
+    path = need_shared(LND_2026)
+    cam = Camera(np.array([[350.0, 0, 319.5], [0, 350.0, 239.5], [0, 0, 1]]), 640, 480)
+    paths = render_video(tmp_path / "v", load_tool(str(path), shaft_length=None), cam, "tissue_lift", n_frames=12,
+                         seed=3)
+    assert main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
+                 "--tool", str(path), "--out", str(tmp_path / "o"), "--no-overlay", "--smooth", "0"]) == 0
+    summ = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summ["shaft_length_m"] is None and "reach no image border" in summ["shaft_length_note"]
+    est, gt = read_csv(tmp_path / "o" / "kinematics.csv"), read_csv(paths["gt"])
+    tip = np.linalg.norm(est.T_camera_tooltip[:, :3, 3] - gt.T_camera_tooltip[:12, :3, 3], axis=1) * 1e3
+    assert np.median(tip) < 4.0, tip
+
+
+@pytest.mark.slow
+def test_track_cli_a_shaft_seen_toward_its_vanishing_point_keeps_its_length(tmp_path):
+    """Masks that reach no image border because the shaft points away from the camera (it tapers off
+    inside the image): the first mask's search prefers the preset's 0.30 m shaft to the 40 mm piece."""
+    import json
+
+    import av
+    from PIL import Image
+
+    from conftest import LND_2026, need_shared
+    from surgipose.camera_io import write_ros_camera_info
+    from surgipose.cli import main
+    from surgipose.geometry import np_transform
+    from surgipose.render.fit import mesh_mask
+    from surgipose.tool import load_tool
+
+    path = need_shared(LND_2026)
+    cam = Camera.default()
+    a = np.radians(20.0)                         # the shaft's +z (toward the tip) 20 deg off the line of sight
+    z = np.array([np.sin(a), 0.3 * np.sin(a), -np.cos(a)])
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    T = np_transform(np.stack([x, np.cross(z, x), z], 1), [0.0, 0.0, 0.09])
+    m = mesh_mask(load_tool(str(path)), T, np.array([0.3, 0.4, 0.1]), cam.K, cam.height, cam.width, None)
+    (tmp_path / "masks").mkdir()
+    with av.open(str(tmp_path / "v.mp4"), "w") as out:
+        s = out.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = cam.width, cam.height, "yuv420p"
+        for i in range(3):
+            Image.fromarray(m.astype(np.uint8) * 255).save(tmp_path / "masks" / f"{i:05d}.png")
+            for pk in s.encode(av.VideoFrame.from_ndarray(np.zeros((cam.height, cam.width, 3), np.uint8))):
+                out.mux(pk)
+        for pk in s.encode():
+            out.mux(pk)
+    write_ros_camera_info(cam, tmp_path / "cam.yaml")
+    assert main(["track", str(tmp_path / "v.mp4"), "--camera", str(tmp_path / "cam.yaml"), "--masks",
+                 str(tmp_path / "masks"), "--tool", str(path), "--out", str(tmp_path / "o"), "--no-overlay",
+                 "--smooth", "0"]) == 0
+    summ = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summ["shaft_length_m"] == pytest.approx(0.30) and "0.3 m long" in summ["shaft_length_note"]

@@ -249,6 +249,33 @@ def _read_image(p: Path):
         return None, type(e).__name__ + (f": {e}" if str(e) else "")
 
 
+def reaches_border(mask: np.ndarray, margin: int = 2, min_px: int = 3) -> bool:
+    """Whether at least ``min_px`` mask pixels lie within ``margin`` pixels of the image border (an
+    instrument's shaft enters the view from outside it)."""
+    m = np.asarray(mask, bool)
+    k = max(int(margin), 1)
+    edge = m[:k].sum() + m[-k:].sum() + m[k:-k, :k].sum() + m[k:-k, -k:].sum()
+    return int(edge) >= min_px
+
+
+def shaft_end_in_view(masks, frames, n_samples: int = 15, min_mask_px: int = 50) -> tuple[bool, int, int]:
+    """Whether the tool's masks show its shaft ending inside the image: most of up to ``n_samples``
+    masks spread over ``frames`` (each with at least ``min_mask_px`` pixels) reach no image border.
+    ``masks``: frame index -> (H, W) bool or None.  -> (decision, masks inside the image, masks looked at)."""
+    frames = list(frames)
+    if not frames:
+        return False, 0, 0
+    pick = sorted(set(np.linspace(0, len(frames) - 1, min(n_samples, len(frames))).round().astype(int)))
+    seen = inside = 0
+    for k in pick:
+        m = masks(frames[k])
+        if m is None or int(np.count_nonzero(m)) < min_mask_px:
+            continue
+        seen += 1
+        inside += not reaches_border(m)
+    return seen > 0 and 2 * inside > seen, inside, seen
+
+
 def fill_small_holes(mask: np.ndarray, max_fraction: float = 0.01) -> np.ndarray:
     """``mask`` (bool) with its enclosed holes of at most ``max_fraction`` of its area filled (at least
     16 px): segmenters punch small holes at specular highlights, and a tool's silhouette has none

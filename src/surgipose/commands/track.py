@@ -37,6 +37,12 @@ def register(sub):
     p.add_argument("--rectified", action="store_true",
                    help="the video is rectified: the camera file's projection matrix P is the camera (no distortion)")
     p.add_argument("--tool", default="builtin", help="URDF path or 'builtin'")
+    p.add_argument("--shaft-length", default="auto", metavar="M|auto|spec|mesh",
+                   help="metres of shaft modelled behind the wrist-pitch axis (URDF tools; a shorter shaft mesh is "
+                        "extended by a tube). spec: the tool spec's (0.30 m for the dvrk_model presets, whose files "
+                        "ship a 40 mm piece); mesh: the meshes as they are; auto (default): spec, unless most "
+                        "masks reach no image border (the shaft's end is in view, as in renders of the URDF as "
+                        "shipped): then mesh")
     p.add_argument("--out", required=True)
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--resume", action="store_true", help="continue after the last complete row of OUT/kinematics.csv")
@@ -57,16 +63,64 @@ def register(sub):
     d.set_defaults(func=run_demo)
 
 
-def _tracker(tool, refine_renderer: str = "mesh"):
-    """-> (model, search renderer (round cones), fine renderer (exact meshes) or None)."""
+def _tracker(tool, refine_renderer: str = "mesh", shaft_length="spec"):
+    """-> (model, search renderer (round cones), fine renderer (exact meshes) or None).  ``shaft_length``:
+    as :func:`surgipose.tool.load_tool`'s."""
     from ..render.fit import get_primitives
     from ..render.mesh import MeshRenderer
     from ..render.primitives import PrimitiveRenderer
     from ..tool import load_tool
 
-    model = load_tool(tool)
+    model = load_tool(tool, shaft_length)
     fine = MeshRenderer(model) if refine_renderer == "mesh" else None
     return model, PrimitiveRenderer(model, get_primitives(model)), fine
+
+
+def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
+    """``--shaft-length`` -> (model, search renderer, fine renderer, a note for the user or None).
+
+    ``auto``: the spec's shaft, unless most of 15 masks spread over the video reach no image border
+    (:func:`surgipose.masks.shaft_end_in_view`) and the spec extends the URDF's shaft: then the first
+    usable mask is searched (:func:`surgipose.coarse.coarse_estimate`) with the spec's shaft and with
+    the meshes' as they are, and the lower cost picks (a render of the URDF as shipped shows its short
+    shaft piece ending in the image; a real shaft seen toward its vanishing point tapers off inside
+    the image too, and keeps its length)."""
+    from ..errors import SurgiposeError
+    from ..masks import shaft_end_in_view
+
+    text = str(getattr(args, "shaft_length", "auto")).strip().lower()
+    if text in ("spec", "mesh"):
+        return (*_tracker(args.tool, args.refine_renderer, "spec" if text == "spec" else None), None)
+    if text != "auto":
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        if not v > 0:
+            raise SurgiposeError(f"--shaft-length {text}: expected metres > 0, auto, spec or mesh")
+        return (*_tracker(args.tool, args.refine_renderer, v), None)
+    spec = _tracker(args.tool, args.refine_renderer, "spec")
+    if args.tool in (None, "", "builtin", "builtin:lnd") or spec[0].spec.shaft_length is None:
+        return (*spec, None)
+    frames = [f for f in masks.frames if n_frames <= 0 or f < n_frames]
+    inside, k, seen = shaft_end_in_view(lambda i: masks[i], frames, min_mask_px=cfg.min_mask_px)
+    if not inside:
+        return (*spec, None)
+    from ..coarse import coarse_estimate
+    from ..track import usable_mask
+
+    first = next((i for i in frames if usable_mask(masks[i], cfg) is not None), None)
+    m = usable_mask(_undistorted_mask(cam, masks[first]), cfg) if first is not None else None
+    if m is None:
+        return (*spec, None)
+    mesh = _tracker(args.tool, args.refine_renderer, None)
+    cost = [coarse_estimate(t[1], t[0], cam.undistorted(), m, None, cfg.coarse, fine=t[2]).loss for t in (spec, mesh)]
+    pick = mesh if cost[1] < cost[0] else spec
+    return (*pick, f"{args.masks}: {k} of {seen} masks looked at reach no image border; on frame {first} the shaft "
+                   f"of {Path(args.tool).name}'s meshes as they are fits at cost {cost[1]:.2e}, the "
+                   f"{spec[0].spec.shaft_length:g} m shaft at {cost[0]:.2e}: the shaft is modelled "
+                   + ("as the meshes have it" if pick is mesh else f"{spec[0].spec.shaft_length:g} m long")
+                   + " (--shaft-length M|spec|mesh sets it)")
 
 
 def _undistorted_image(cam, f):
@@ -117,13 +171,15 @@ def run_track(args):
         print(f"warning: {note}", file=sys.stderr)
     # the first mask read now: a folder that needs --mask-id (several ids) stops before any output is written
     masks.mask(next(i for i in masks.frames if info.n_frames <= 0 or i < info.n_frames))
-    model, renderer, fine = _tracker(args.tool, args.refine_renderer)
+    cfg = TrackConfig()
+    model, renderer, fine, shaft_note = _shaft_tracker(args, masks, cam, info.n_frames, cfg)
+    if shaft_note:
+        print(f"warning: {shaft_note}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n = info.n_frames if info.n_frames > 0 else None
     t0 = time.perf_counter()
     bar = tqdm(total=args.max_frames or n, unit="frame", desc="track")
-    cfg = TrackConfig()
     # the default fits silhouettes: a frame is converted (and undistorted) only where the roll twin's
     # colour check asks for it (TrackConfig.twin_rgb)
     rgb = True if cfg.needs_rgb else ("lazy" if cfg.twin_rgb else False)
@@ -138,7 +194,8 @@ def run_track(args):
     # the tracking stages (decode ... write); the smoother's information is timed on its own
     t_info = summary["seconds_per_stage"].get("information", 0.0)
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
-                   refine_renderer=args.refine_renderer, stereo=side,
+                   refine_renderer=args.refine_renderer, stereo=side, shaft_length_m=model.spec.shaft_length,
+                   shaft_length_note=shaft_note,
                    seconds_tracking=time.perf_counter() - t0 - t_info)
     expected = min(n, args.max_frames) if n and args.max_frames else n
     done = len(read_csv(out / "kinematics.csv")) if (out / "kinematics.csv").is_file() else 0

@@ -1,14 +1,19 @@
 """Tool models: URDF loading, the built-in LND, differentiable FK."""
 from .builtin import builtin_lnd, write_urdf
 from .model import PARTS, Joint, JointMapping, Link, ToolModel, ToolModelError, ToolSpec, Visual, decimate
-from .urdf import load_spec, load_urdf
+from .urdf import SPEC, load_spec, load_urdf
 
 
-def load_tool(tool: str | None = None) -> ToolModel:
-    """``None`` / ``"builtin"`` -> the built-in LND; otherwise a URDF path."""
+def load_tool(tool: str | None = None, shaft_length: float | None | str = SPEC) -> ToolModel:
+    """``None`` / ``"builtin"`` -> the built-in LND; otherwise a URDF path.  ``shaft_length`` (URDFs):
+    metres of shaft behind the wrist-pitch axis, None: the meshes as they are, ``"spec"``: the tool
+    spec's (0.30 m for the dvrk_model presets; see :func:`load_urdf`)."""
     if tool in (None, "", "builtin", "builtin:lnd"):
+        if shaft_length != SPEC:
+            raise ToolModelError("the built-in tool's shaft is part of its model (0.30 m behind the pitch axis); "
+                                 "a shaft length applies to URDF tools")
         return builtin_lnd()
-    return load_urdf(tool)
+    return load_urdf(tool, shaft_length=shaft_length)
 
 
 __all__ = ["PARTS", "Joint", "JointMapping", "Link", "ToolModel", "ToolModelError", "ToolSpec", "Visual",

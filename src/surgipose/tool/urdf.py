@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import xml.etree.ElementTree as ET
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +56,13 @@ def _load_mesh(path: Path, urdf_path: Path) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.asarray(loaded.vertices, float), np.asarray(loaded.faces), process=True)
 
 
-def load_urdf(path: str | os.PathLike, spec: ToolSpec | None = None, load_meshes: bool = True) -> ToolModel:
+SPEC = "spec"     # load_urdf(shaft_length=SPEC): the spec's shaft length
+
+
+def load_urdf(path: str | os.PathLike, spec: ToolSpec | None = None, load_meshes: bool = True,
+              shaft_length: float | None | str = SPEC) -> ToolModel:
+    """``shaft_length``: metres of shaft behind the wrist-pitch axis (a shorter shaft mesh is extended),
+    None: the meshes as they are, ``"spec"``: the spec's (:class:`ToolSpec`)."""
     path = Path(path)
     if not path.is_file():
         raise ToolModelError(f"{path}: URDF file not found")
@@ -140,6 +147,10 @@ def load_urdf(path: str | os.PathLike, spec: ToolSpec | None = None, load_meshes
 
     if spec is None:
         spec = _find_spec(path, name, joints)
+    if shaft_length != SPEC:
+        if shaft_length is not None and not float(shaft_length) > 0:
+            raise ToolModelError(f"{path}: shaft length must be > 0 m (None: the meshes as they are), not {shaft_length}")
+        spec = replace(spec, shaft_length=None if shaft_length is None else float(shaft_length))
     return ToolModel(name, links, joints, spec, source=str(path))
 
 
