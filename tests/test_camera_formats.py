@@ -34,6 +34,22 @@ def test_ros_camera_info(tmp_path):
     assert not is_stereo(p)          # one camera: `track --stereo` uses it as it is
 
 
+def test_resized_camera_sees_the_same_rays():
+    """A resized stream's camera: every point lands at the same place relative to the pixel grid
+    ((u + 0.5) s - 0.5), with the distortion kept; another aspect ratio scales each axis."""
+    cam = Camera(np.array([[910.0, 0.5, 322.0], [0, 905.0, 241.0], [0, 0, 1]]), 640, 480,
+                 np.array([-0.2, 0.1, 0.001, -0.002, 0.0]))
+    small = cam.resized(320, 240)
+    assert (small.width, small.height) == (320, 240)
+    np.testing.assert_array_equal(small.dist, cam.dist)
+    pts = np.array([[0.01, -0.02, 0.1], [-0.03, 0.01, 0.12], [0.0, 0.0, 0.08]])
+    np.testing.assert_allclose(small.project(pts), (cam.project(pts) + 0.5) * 0.5 - 0.5, atol=1e-9)
+    np.testing.assert_allclose(cam.resized(640, 480).K, cam.K)
+    wide = cam.resized(1280, 720)
+    np.testing.assert_allclose(wide.project(pts, distort=False),
+                               (cam.project(pts, distort=False) + 0.5) * [2.0, 1.5] - 0.5, atol=1e-9)
+
+
 def test_ros2_camera_info_dump(tmp_path):
     p = tmp_path / "info.yaml"
     p.write_text("header: {frame_id: left}\nheight: 480\nwidth: 640\ndistortion_model: plumb_bob\n"

@@ -878,6 +878,33 @@ def test_track_cli_rejects_a_bad_shaft_length_before_tracking(tmp_path, video, c
     assert rc == 2 and len(err) == 1 and msg in err[0] and not (tmp_path / "o").exists()
 
 
+def test_track_cli_resize_camera(tmp_path, video, capsys):
+    """A calibration of the stream at twice the video's size: the mismatch says to pass
+    --resize-camera, which tracks the rows of the video's own camera; another aspect ratio is refused."""
+    from surgipose.camera_io import write_ros_camera_info
+    from surgipose.cli import main
+    from surgipose.table import read_csv
+
+    cam, paths = video
+    big = Camera(np.array([[900.0, 0, 319.5], [0, 900.0, 239.5], [0, 0, 1]]), 640, 480)    # = cam at 2x
+    np.testing.assert_allclose(big.resized(cam.width, cam.height).K, cam.K)
+    write_ros_camera_info(big, tmp_path / "big.yaml")
+    write_ros_camera_info(Camera(big.K, 640, 400), tmp_path / "crop.yaml")
+    args = lambda c, out: ["track", str(paths["video"]), "--camera", str(tmp_path / c), "--masks", str(paths["masks"]),
+                           "--out", str(tmp_path / out), "--no-overlay", "--smooth", "0", "--max-frames", "3"]
+    assert main(args("big.yaml", "x")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "640x480 but" in err[0] and "pass --resize-camera" in err[0]
+    assert main(args("crop.yaml", "y") + ["--resize-camera"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another aspect ratio" in err[0]
+    assert main(args("big.yaml", "r") + ["--resize-camera"]) == 0
+    assert main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
+                 "--out", str(tmp_path / "own"), "--no-overlay", "--smooth", "0", "--max-frames", "3"]) == 0
+    a, b = read_csv(tmp_path / "own" / "kinematics.csv"), read_csv(tmp_path / "r" / "kinematics.csv")
+    np.testing.assert_allclose(b.T_camera_tooltip, a.T_camera_tooltip, atol=1e-9)
+
+
 def test_track_cli_one_half_of_a_side_by_side_stereo_video(tmp_path, video, capsys):
     """``--stereo right`` tracks the right half of a side-by-side video with the right camera of a stereo
     calibration file: the rows of the mono video; the overlay is the half's size. Without ``--stereo``

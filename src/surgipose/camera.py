@@ -105,6 +105,12 @@ class Camera:
         K[1, 2] = (self.cy - y0 + 0.5) * sy - 0.5
         return Camera(K, ow, oh, np.zeros(5), self.name + "_crop")
 
+    def resized(self, width: int, height: int) -> "Camera":
+        """The same camera at another resolution (its images resized, not cropped): K scaled about pixel
+        centres as in :meth:`crop`, the distortion (in normalised coordinates) kept."""
+        c = self.crop(0.0, 0.0, self.width, self.height, (int(width), int(height)))
+        return Camera(c.K, int(width), int(height), self.dist.copy(), f"{self.name}_{int(width)}x{int(height)}")
+
     @classmethod
     def pinhole(cls, width: int, height: int, fx: float, fy: float | None = None, cx: float | None = None,
                 cy: float | None = None, name: str = "pinhole") -> "Camera":

@@ -36,6 +36,9 @@ def register(sub):
                         "K1/K2) gives this side's camera; masks are the half's size")
     p.add_argument("--rectified", action="store_true",
                    help="the video is rectified: the camera file's projection matrix P is the camera (no distortion)")
+    p.add_argument("--resize-camera", action="store_true",
+                   help="the video is the calibrated stream resized (same view, fewer or more pixels): scale the "
+                        "camera file's intrinsics to the video's size")
     p.add_argument("--tool", default="builtin", help="URDF path or 'builtin'")
     p.add_argument("--shaft-length", default="auto", metavar="M|auto|spec|mesh",
                    help="metres of shaft modelled behind the wrist-pitch axis (URDF tools; a shorter shaft mesh is "
@@ -159,10 +162,17 @@ def run_track(args):
     info = probe(args.video)
     region = stereo_half(info, side) if side else None      # the part of each frame that is tracked
     vw, vh = (region[2], region[3]) if region else (info.width, info.height)
+    if (vw, vh) != (cam.width, cam.height) and getattr(args, "resize_camera", False):
+        if abs(vw * cam.height - vh * cam.width) > max(vw, vh, cam.width, cam.height) // 100:
+            raise SurgiposeError(f"{args.camera}: --resize-camera: camera is {cam.width}x{cam.height}, video "
+                                 f"{vw}x{vh}: another aspect ratio (cropped, not resized?)")
+        cam = cam.resized(vw, vh)
     if (vw, vh) != (cam.width, cam.height):
         what = f"the {side} half of {args.video}" if side else args.video
         hint = (" (side-by-side stereo? pass --stereo left or --stereo right)"
-                if not side and (info.width, info.height) == (2 * cam.width, cam.height) else "")
+                if not side and (info.width, info.height) == (2 * cam.width, cam.height) else
+                " (the calibrated stream resized? pass --resize-camera)"
+                if vw * cam.height == vh * cam.width else "")
         raise SurgiposeError(f"{args.camera}: camera is {cam.width}x{cam.height} but {what} is {vw}x{vh}{hint}")
     masks = MaskSource(args.masks, getattr(args, "mask_id", None), size=(cam.width, cam.height),
                        index_offset=getattr(args, "mask_index_offset", 0))
