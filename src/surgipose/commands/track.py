@@ -84,12 +84,12 @@ def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
 
     ``auto``: the spec's shaft, unless most of 15 masks spread over the video reach no image border
     (:func:`surgipose.masks.shaft_end_in_view`) and the spec extends the URDF's shaft: then the first
-    usable mask is searched (:func:`surgipose.coarse.coarse_estimate`) with the spec's shaft and with
+    usable mask that reaches no border is searched (:func:`surgipose.coarse.coarse_estimate`) with the spec's shaft and with
     the meshes' as they are, and the lower cost picks (a render of the URDF as shipped shows its short
     shaft piece ending in the image; a real shaft seen toward its vanishing point tapers off inside
     the image too, and keeps its length)."""
     from ..errors import SurgiposeError
-    from ..masks import shaft_end_in_view
+    from ..masks import reaches_border, shaft_end_in_view
 
     text = str(getattr(args, "shaft_length", "auto")).strip().lower()
     if text in ("spec", "mesh"):
@@ -112,7 +112,8 @@ def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
     from ..coarse import coarse_estimate
     from ..track import usable_mask
 
-    first = next((i for i in frames if usable_mask(masks[i], cfg) is not None), None)
+    # the first mask that shows the shaft's end (one that reaches a border fits either shaft)
+    first = next((i for i in frames if (u := usable_mask(masks[i], cfg)) is not None and not reaches_border(u)), None)
     m = usable_mask(_undistorted_mask(cam, masks[first]), cfg) if first is not None else None
     if m is None:
         return (*spec, None)
