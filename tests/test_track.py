@@ -83,6 +83,69 @@ def test_track_statuses_and_accuracy(tmp_path, builtin_tool, video):
     assert res["ade_mm"] < 5.0
 
 
+def test_searches_back_off_while_no_tool_is_found(tmp_path, builtin_tool, video, monkeypatch):
+    """Masks of something else for 12 frames: three searches find no tool, then the frames between
+    searches are reported lost without one (1, 2, 4 frames: each search costs seconds); the tool's own
+    masks are searched again as the back-off allows and tracked.  (The searches on the other masks
+    fail at once here, as the coarse estimator does on a mask it cannot read: the schedule is tested.)"""
+    import cv2
+
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.track import track_frames
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    ms = MaskSource(paths["masks"])
+    blob = np.zeros((cam.height, cam.width), bool)
+    cv2.circle(blob.view(np.uint8), (60, 170), 40, 1, -1)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    real, calls = trk.coarse_estimate, []
+
+    def coarse(renderer, model, camera, mask, *a, **k):
+        calls.append(len(calls))
+        if mask.sum() == blob.sum() and (mask == blob).all():
+            raise ValueError("no tool in this mask")
+        return real(renderer, model, camera, mask, *a, **k)
+
+    monkeypatch.setattr(trk, "coarse_estimate", coarse)
+    summ = track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 16),
+                        lambda i: blob if i < 12 else ms[i], tmp_path / "k.csv")
+    st = list(read_csv(tmp_path / "k.csv").extras["status"])
+    assert st[:12] == ["lost"] * 12 and summ["lost_unsearched"] == 7     # searched on frames 0, 1, 2, 4, 7
+    assert st[12] == "reinitialised" and st[13:] == ["tracked"] * 3 and len(calls) == 6
+    calls.clear()
+    summ = track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 13), lambda i: blob if i < 12 else ms[i],
+                        tmp_path / "k0.csv", trk.TrackConfig(lost_backoff_after=0))        # off: every frame
+    assert summ["lost_unsearched"] == 0 and len(calls) == 13
+
+
+def test_track_cli_warns_when_most_frames_are_lost(tmp_path, video, monkeypatch, capsys):
+    import cv2
+
+    import surgipose.track as trk
+    from surgipose.cli import main
+
+    cam, paths = video
+    (tmp_path / "m").mkdir()
+    for i in range(6):
+        blob = np.zeros((cam.height, cam.width), np.uint8)
+        cv2.circle(blob, (60 + 5 * i, 170), 40, 255, -1)
+        cv2.imwrite(str(tmp_path / "m" / f"{i:05d}.png"), blob)
+
+    def no_tool(*a, **k):
+        raise ValueError("no tool in this mask")
+
+    monkeypatch.setattr(trk, "coarse_estimate", no_tool)
+    assert main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(tmp_path / "m"),
+                 "--out", str(tmp_path / "o"), "--no-overlay", "--max-frames", "6"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: 6 of 6 frames with a mask are lost (no fit): is builtin the instrument" in err
+
+
 def test_track_resume_continues_after_last_row(tmp_path, builtin_tool, video):
     from surgipose.table import read_csv
 

@@ -56,6 +56,10 @@ class TrackConfig:
                                        # frame; a re-initialisation costing more than lost_factor x max_cost, or
                                        # more than lost_factor x the recent tracked frames' median cost, is "lost"
     recent_floor: float = 5e-4         # ... that median taken as at least this
+    lost_backoff_after: int = 3        # this many coarse searches in a row that found no tool ("lost": a wrong
+    lost_backoff_max: int = 15         # tool model, masks of something else) and the next frames are reported
+                                       # lost without one: 1, 2, 4, ... up to lost_backoff_max frames between
+                                       # searches, until a frame tracks again (0: a search on every frame)
     joint_recheck_every: int = 10      # frames between wrist / jaw searches at the tracked pose (0: never);
     joint_recheck_max: int = 80        # ... each search the track survives doubles that gap, up to this (a
                                        # re-initialisation or a search that wins resets it)
@@ -205,6 +209,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     pending = []         # rows held back until that is decided
     deferred = None      # (frame, state): a noisy video's search answer, the next frame's second start
     back = None          # frames since a fresh re-initialisation, fitted again backward (TrackConfig.backfill)
+    lost_run = 0         # coarse searches in a row that ended "lost" (TrackConfig.lost_backoff_after)
+    search_at = 0        # ... and the first frame the next one may run on
+    unsearched = 0       # frames reported lost without a search (that back-off)
 
     def prepare(item):
         """A frame's usable mask and its silhouette crops (None for a frame done before a resume), with the
@@ -272,6 +279,12 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 was_suspect = False
                 if twin is not None:
                     twin["gap"] = True
+            elif idx < search_at:
+                # the last searches found no tool in this video's masks: none on this frame (each costs seconds)
+                status, T, q, loss, iou, nit = "lost", None, None, np.nan, np.nan, 0
+                vel = search = twin = back = None
+                was_suspect = False
+                unsearched += 1
             else:
                 allow = idx - last_coarse >= recheck_gap
                 jc = cfg.joint_recheck_every > 0 and idx - last_joint >= joint_gap
@@ -343,6 +356,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     misses = stage.get("n_confirm", 0) - stage.get("n_confirm_kept", 0)
                     costly = loss > cfg.max_cost and misses < cfg.confirm_misses
                     confirm_at = {idx + d for d in cfg.confirm_after} if costly else set()
+                if ran and status == "lost" and cfg.lost_backoff_after > 0:
+                    lost_run += 1
+                    k = lost_run - cfg.lost_backoff_after
+                    if k >= 0:
+                        search_at = idx + 1 + min(2 ** k, max(cfg.lost_backoff_max, 1))
+                elif status in ("tracked", "reinitialised"):
+                    lost_run = 0
                 if ran:
                     last_coarse = idx
                     recheck_gap = (min(2 * recheck_gap, cfg.recheck_max) if status == "tracked"
@@ -441,6 +461,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             "backfilled_rows": backfilled,  # rows after re-initialisations replaced by the backward fit
             "twin_colour_checks": colour_checks,   # roll-twin windows decided with the frames' colour
             "confirmations": confirms,     # costly re-initialisations searched again, and the searches kept
+            "lost_unsearched": unsearched,  # frames reported lost without a search (TrackConfig.lost_backoff_after)
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
 

@@ -214,6 +214,11 @@ def run_track(args):
         print(f"warning: {args.video}: the video ended after {done} of {expected} frames (truncated?); "
               f"the frames read are in {out / 'kinematics.csv'}")
         summary["truncated"] = True
+    sc = summary["status_counts"]
+    fitted = sum(sc.get(k, 0) for k in ("tracked", "reinitialised", "lost"))
+    if fitted and 2 * sc.get("lost", 0) > fitted:
+        print(f"warning: {sc['lost']} of {fitted} frames with a mask are lost (no fit): is {args.tool} the instrument "
+              f"in {args.video}, and {args.masks} its masks?", file=sys.stderr)
     summary["fps"] = summary["frames"] / summary["seconds_tracking"] if summary["seconds_tracking"] > 0 else None
     # the coarse search (first frame, re-initialisations, re-checks) is a few seconds each time: without it
     rest = summary["seconds_tracking"] - summary["seconds_per_stage"].get("coarse", 0.0)
