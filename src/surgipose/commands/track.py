@@ -45,7 +45,7 @@ def register(sub):
                         "extended by a tube). spec: the tool spec's (0.30 m for the dvrk_model presets, whose files "
                         "ship a 40 mm piece); mesh: the meshes as they are; auto (default): spec, unless most "
                         "masks reach no image border (the shaft's end is in view, as in renders of the URDF as "
-                        "shipped): then mesh")
+                        "shipped): then whichever of spec and mesh fits the first such mask better")
     p.add_argument("--out", required=True)
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--resume", action="store_true", help="continue after the last complete row of OUT/kinematics.csv")
@@ -90,6 +90,7 @@ def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
     the image too, and keeps its length)."""
     from ..errors import SurgiposeError
     from ..masks import reaches_border, shaft_end_in_view
+    from ..tool import is_builtin
 
     text = str(getattr(args, "shaft_length", "auto")).strip().lower()
     if text in ("spec", "mesh"):
@@ -103,7 +104,7 @@ def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
             raise SurgiposeError(f"--shaft-length {text}: expected metres > 0, auto, spec or mesh")
         return (*_tracker(args.tool, args.refine_renderer, v), None)
     spec = _tracker(args.tool, args.refine_renderer, "spec")
-    if args.tool in (None, "", "builtin", "builtin:lnd") or spec[0].spec.shaft_length is None:
+    if is_builtin(args.tool) or spec[0].spec.shaft_length is None:
         return (*spec, None)
     frames = [f for f in masks.frames if n_frames <= 0 or f < n_frames]
     inside, k, seen = shaft_end_in_view(lambda i: masks[i], frames, min_mask_px=cfg.min_mask_px)

@@ -4,11 +4,16 @@ from .model import PARTS, Joint, JointMapping, Link, ToolModel, ToolModelError, 
 from .urdf import SPEC, load_spec, load_urdf
 
 
+def is_builtin(tool: str | None) -> bool:
+    """Whether ``tool`` (a ``--tool`` value) names the built-in LND."""
+    return tool in (None, "", "builtin", "builtin:lnd")
+
+
 def load_tool(tool: str | None = None, shaft_length: float | None | str = SPEC) -> ToolModel:
     """``None`` / ``"builtin"`` -> the built-in LND; otherwise a URDF path.  ``shaft_length`` (URDFs):
     metres of shaft behind the wrist-pitch axis, None: the meshes as they are, ``"spec"``: the tool
     spec's (0.30 m for the dvrk_model presets; see :func:`load_urdf`)."""
-    if tool in (None, "", "builtin", "builtin:lnd"):
+    if is_builtin(tool):
         if shaft_length != SPEC:
             raise ToolModelError("the built-in tool's shaft is part of its model (0.30 m behind the pitch axis); "
                                  "a shaft length applies to URDF tools")
@@ -17,4 +22,4 @@ def load_tool(tool: str | None = None, shaft_length: float | None | str = SPEC) 
 
 
 __all__ = ["PARTS", "Joint", "JointMapping", "Link", "ToolModel", "ToolModelError", "ToolSpec", "Visual",
-           "builtin_lnd", "decimate", "load_spec", "load_tool", "load_urdf", "write_urdf"]
+           "builtin_lnd", "decimate", "is_builtin", "load_spec", "load_tool", "load_urdf", "write_urdf"]
