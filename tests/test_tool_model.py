@@ -642,3 +642,20 @@ def test_shaft_length_chosen_when_loading(builtin_tool, tmp_path):
     with pytest.raises(ToolModelError, match="built-in tool's shaft"):
         load_tool("builtin", shaft_length=0.4)
     assert load_tool("builtin").name == builtin_tool.name
+    from surgipose.tool import parse_shaft_length
+
+    assert parse_shaft_length("spec") == "spec" and parse_shaft_length(" Mesh ") is None
+    assert parse_shaft_length("0.25") == 0.25 and parse_shaft_length("auto", auto=True) == "auto"
+    for bad in ("auto", "0", "-1", "nan", "long"):
+        with pytest.raises(ToolModelError, match=f"--shaft-length {bad}: expected metres > 0, spec or mesh"):
+            parse_shaft_length(bad)
+
+
+def test_synth_video_cli_shaft_length_errors(tmp_path, capsys):
+    from surgipose.cli import main
+
+    for value, msg in (("x", "--shaft-length x: expected metres > 0, spec or mesh"),
+                       ("mesh", "the built-in tool's shaft is part of its model")):
+        assert main(["synth", "video", "--out", str(tmp_path / "v"), "--frames", "2", "--shaft-length", value]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0] and not (tmp_path / "v").exists()

@@ -36,6 +36,10 @@ def register(sub):
                                   "masks_noisy.csv and meta.json into --out.")
     v.add_argument("--out", required=True, metavar="DIR", help="output folder")
     v.add_argument("--tool", default=None, help="tool URDF (default: the built-in Large Needle Driver)")
+    v.add_argument("--shaft-length", default="spec", metavar="M|spec|mesh",
+                   help="metres of shaft behind the wrist-pitch axis (URDF tools): spec (default: the tool spec's, "
+                        "0.30 m for the dvrk_model presets), mesh (the URDF's meshes as shipped: dvrk_model's 40 mm "
+                        "piece), or a length")
     v.add_argument("--trajectory", choices=TRAJECTORIES, default="tissue_lift", help="motion (default %(default)s)")
     v.add_argument("--frames", type=int, default=150, help="number of frames (default %(default)s; replay: 0 = the whole recording)")
     v.add_argument("--fps", type=float, default=30.0, help="frame rate (default %(default)s)")
@@ -68,10 +72,10 @@ def register(sub):
     d.set_defaults(func=run_dataset)
 
 
-def _load_tool(path):
-    from ..tool import load_tool
+def _load_tool(path, shaft_length: str = "spec"):
+    from ..tool import load_tool, parse_shaft_length
 
-    return load_tool(path)
+    return load_tool(path, parse_shaft_length(shaft_length))
 
 
 def run_video(args) -> int:
@@ -81,7 +85,7 @@ def run_video(args) -> int:
 
     if args.frames < 0 or (args.frames == 0 and args.trajectory != "replay"):
         raise SynthError(f"--frames must be >= 1 (0 only for replay), got {args.frames}")
-    model = _load_tool(args.tool)
+    model = _load_tool(args.tool, getattr(args, "shaft_length", "spec"))
     cam = _camera(args)
     kw = {}
     if args.trajectory == "replay":

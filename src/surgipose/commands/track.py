@@ -88,21 +88,12 @@ def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
     the meshes' as they are, and the lower cost picks (a render of the URDF as shipped shows its short
     shaft piece ending in the image; a real shaft seen toward its vanishing point tapers off inside
     the image too, and keeps its length)."""
-    from ..errors import SurgiposeError
     from ..masks import reaches_border, shaft_end_in_view
-    from ..tool import is_builtin
+    from ..tool import is_builtin, parse_shaft_length
 
-    text = str(getattr(args, "shaft_length", "auto")).strip().lower()
-    if text in ("spec", "mesh"):
-        return (*_tracker(args.tool, args.refine_renderer, "spec" if text == "spec" else None), None)
-    if text != "auto":
-        try:
-            v = float(text)
-        except ValueError:
-            v = float("nan")
-        if not v > 0:
-            raise SurgiposeError(f"--shaft-length {text}: expected metres > 0, auto, spec or mesh")
-        return (*_tracker(args.tool, args.refine_renderer, v), None)
+    length = parse_shaft_length(getattr(args, "shaft_length", "auto"), auto=True)
+    if length != "auto":
+        return (*_tracker(args.tool, args.refine_renderer, length), None)
     spec = _tracker(args.tool, args.refine_renderer, "spec")
     if is_builtin(args.tool) or spec[0].spec.shaft_length is None:
         return (*spec, None)

@@ -9,6 +9,23 @@ def is_builtin(tool: str | None) -> bool:
     return tool in (None, "", "builtin", "builtin:lnd")
 
 
+def parse_shaft_length(text, auto: bool = False):
+    """A ``--shaft-length`` value -> ``"spec"``, None (``mesh``: the meshes as they are), metres, or
+    ``"auto"`` (where ``auto`` is allowed)."""
+    t = str(text).strip().lower()
+    if t == SPEC or (auto and t == "auto"):
+        return t
+    if t == "mesh":
+        return None
+    try:
+        v = float(t)
+    except ValueError:
+        v = float("nan")
+    if not v > 0:
+        raise ToolModelError(f"--shaft-length {text}: expected metres > 0, {'auto, ' if auto else ''}spec or mesh")
+    return v
+
+
 def load_tool(tool: str | None = None, shaft_length: float | None | str = SPEC) -> ToolModel:
     """``None`` / ``"builtin"`` -> the built-in LND; otherwise a URDF path.  ``shaft_length`` (URDFs):
     metres of shaft behind the wrist-pitch axis, None: the meshes as they are, ``"spec"``: the tool
@@ -22,4 +39,4 @@ def load_tool(tool: str | None = None, shaft_length: float | None | str = SPEC) 
 
 
 __all__ = ["PARTS", "Joint", "JointMapping", "Link", "ToolModel", "ToolModelError", "ToolSpec", "Visual",
-           "builtin_lnd", "decimate", "is_builtin", "load_spec", "load_tool", "load_urdf", "write_urdf"]
+           "builtin_lnd", "decimate", "is_builtin", "load_spec", "load_tool", "parse_shaft_length", "load_urdf", "write_urdf"]
