@@ -1014,6 +1014,13 @@ def test_track_cli_one_half_of_a_side_by_side_stereo_video(tmp_path, video, caps
     np.testing.assert_allclose(b.q, a.q, atol=0.02)
     ov = probe(tmp_path / "r" / "overlay.mp4")
     assert (ov.width, ov.height) == (cam.width, cam.height)
+    # an export's images are the tracked half too (summary.json "region")
+    from surgipose.export.common import episode_frames, episodes_from_runs
+
+    ep = episodes_from_runs([tmp_path / "r"])[0]
+    imgs = list(episode_frames(ep))
+    right = [f[:, cam.width:] for _, f, _ in iter_frames(sbs, 0, 3)]
+    assert len(imgs) == 3 and all(np.array_equal(a, b) for a, b in zip(imgs, right))
 
 
 def test_track_cli_resumed_run_smooths_with_every_rows_information(tmp_path, builtin_tool, video):

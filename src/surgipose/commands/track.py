@@ -197,7 +197,8 @@ def run_track(args):
     # the tracking stages (decode ... write); the smoother's information is timed on its own
     t_info = summary["seconds_per_stage"].get("information", 0.0)
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
-                   refine_renderer=args.refine_renderer, stereo=side, shaft_length_m=model.spec.shaft_length,
+                   refine_renderer=args.refine_renderer, stereo=side,
+                   region=list(region) if region else None, shaft_length_m=model.spec.shaft_length,
                    shaft_length_note=shaft_note,
                    seconds_tracking=time.perf_counter() - t0 - t_info)
     expected = min(n, args.max_frames) if n and args.max_frames else n

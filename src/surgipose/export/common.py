@@ -245,7 +245,8 @@ def atomic_output_dir(out: str | os.PathLike, overwrite: bool = False):
 
 
 def episode_frames(ep: Episode, size: tuple[int, int] | None = None):
-    """Yield the RGB frames (uint8 H x W x 3) of an episode's rows from its video, in order."""
+    """Yield the RGB frames (uint8 H x W x 3) of an episode's rows from its video, in order (the tracked
+    part of each frame where summary.json has a ``"region"``: one half of a stereo video)."""
     import cv2
 
     from ..videoread import iter_frames
@@ -257,7 +258,15 @@ def episode_frames(ep: Episode, size: tuple[int, int] | None = None):
     want = [int(f) for f in ep.frames]
     pos = 0
     last = -1
-    for i, rgb, _t in iter_frames(ep.run.video, start=want[0], stop=want[-1] + 1):
+    region = ep.run.summary.get("region")      # the part of each frame that was tracked (track --stereo)
+    if region is not None:
+        try:
+            region = tuple(int(v) for v in region)
+        except (TypeError, ValueError):
+            region = ()
+        if len(region) != 4:
+            raise ExportError(f"{ep.run.dir / 'summary.json'}: \"region\" must be [x0, y0, width, height]")
+    for i, rgb, _t in iter_frames(ep.run.video, start=want[0], stop=want[-1] + 1, region=region):
         last = i
         if i != want[pos]:
             continue
