@@ -39,4 +39,5 @@ def load_tool(tool: str | None = None, shaft_length: float | None | str = SPEC) 
 
 
 __all__ = ["PARTS", "Joint", "JointMapping", "Link", "ToolModel", "ToolModelError", "ToolSpec", "Visual",
-           "builtin_lnd", "decimate", "is_builtin", "load_spec", "load_tool", "parse_shaft_length", "load_urdf", "write_urdf"]
+           "builtin_lnd", "decimate", "is_builtin", "load_spec", "load_tool", "load_urdf", "parse_shaft_length",
+           "write_urdf"]
