@@ -173,6 +173,9 @@ def test_shaft_end_in_view_when_most_masks_reach_no_border():
     frames = list(range(15))                     # 15 masks: every one looked at
     got = shaft_end_in_view(lambda i: inside if i % 3 else entering, frames)
     assert got == (True, 10, 15)
+    ends = []
+    assert shaft_end_in_view(lambda i: inside if i % 3 else entering, frames, inside_frames=ends) == got
+    assert ends == [i for i in frames if i % 3]
     assert shaft_end_in_view(lambda i: entering if i % 3 else inside, frames) == (False, 5, 15)
     seen = []
     shaft_end_in_view(lambda i: seen.append(i) or inside, list(range(100, 400)))

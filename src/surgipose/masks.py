@@ -258,10 +258,12 @@ def reaches_border(mask: np.ndarray, margin: int = 2, min_px: int = 3) -> bool:
     return int(edge) >= min_px
 
 
-def shaft_end_in_view(masks, frames, n_samples: int = 15, min_mask_px: int = 50) -> tuple[bool, int, int]:
+def shaft_end_in_view(masks, frames, n_samples: int = 15, min_mask_px: int = 50,
+                      inside_frames: list | None = None) -> tuple[bool, int, int]:
     """Whether the tool's masks show its shaft ending inside the image: most of up to ``n_samples``
     masks spread over ``frames`` (each with at least ``min_mask_px`` pixels) reach no image border.
-    ``masks``: frame index -> (H, W) bool or None.  -> (decision, masks inside the image, masks looked at)."""
+    ``masks``: frame index -> (H, W) bool or None; ``inside_frames``: a list that receives the frames looked
+    at whose mask reaches no border, in order.  -> (decision, masks inside the image, masks looked at)."""
     frames = list(frames)
     if not frames:
         return False, 0, 0
@@ -272,7 +274,10 @@ def shaft_end_in_view(masks, frames, n_samples: int = 15, min_mask_px: int = 50)
         if m is None or int(np.count_nonzero(m)) < min_mask_px:
             continue
         seen += 1
-        inside += not reaches_border(m)
+        if not reaches_border(m):
+            inside += 1
+            if inside_frames is not None:
+                inside_frames.append(frames[k])
     return seen > 0 and 2 * inside > seen, inside, seen
 
 

@@ -84,11 +84,11 @@ def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
 
     ``auto``: the spec's shaft, unless most of 15 masks spread over the video reach no image border
     (:func:`surgipose.masks.shaft_end_in_view`) and the spec extends the URDF's shaft: then the first
-    usable mask that reaches no border is searched (:func:`surgipose.coarse.coarse_estimate`) with the spec's shaft and with
+    of those that reaches no border is searched (:func:`surgipose.coarse.coarse_estimate`) with the spec's shaft and with
     the meshes' as they are, and the lower cost picks (a render of the URDF as shipped shows its short
     shaft piece ending in the image; a real shaft seen toward its vanishing point tapers off inside
     the image too, and keeps its length)."""
-    from ..masks import reaches_border, shaft_end_in_view
+    from ..masks import shaft_end_in_view
     from ..tool import is_builtin, parse_shaft_length
 
     length = parse_shaft_length(getattr(args, "shaft_length", "auto"), auto=True)
@@ -98,15 +98,16 @@ def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
     if is_builtin(args.tool) or spec[0].spec.shaft_length is None:
         return (*spec, None)
     frames = [f for f in masks.frames if n_frames <= 0 or f < n_frames]
-    inside, k, seen = shaft_end_in_view(lambda i: masks[i], frames, min_mask_px=cfg.min_mask_px)
+    shows_end = []          # the masks looked at that show the shaft's end (one that reaches a border fits either)
+    inside, k, seen = shaft_end_in_view(lambda i: masks[i], frames, min_mask_px=cfg.min_mask_px,
+                                        inside_frames=shows_end)
     if not inside:
         return (*spec, None)
     from ..coarse import coarse_estimate
     from ..track import usable_mask
 
-    # the first mask that shows the shaft's end (one that reaches a border fits either shaft)
-    first = next((i for i in frames if (u := usable_mask(masks[i], cfg)) is not None and not reaches_border(u)), None)
-    m = usable_mask(_undistorted_mask(cam, masks[first]), cfg) if first is not None else None
+    first = shows_end[0]
+    m = usable_mask(_undistorted_mask(cam, masks[first]), cfg)
     if m is None:
         return (*spec, None)
     mesh = _tracker(args.tool, args.refine_renderer, None)
@@ -155,8 +156,9 @@ def run_track(args):
     info = probe(args.video)
     region = stereo_half(info, side) if side else None      # the part of each frame that is tracked
     vw, vh = (region[2], region[3]) if region else (info.width, info.height)
+    same_aspect = abs(vw * cam.height - vh * cam.width) <= max(vw, vh, cam.width, cam.height) // 100
     if (vw, vh) != (cam.width, cam.height) and getattr(args, "resize_camera", False):
-        if abs(vw * cam.height - vh * cam.width) > max(vw, vh, cam.width, cam.height) // 100:
+        if not same_aspect:
             raise SurgiposeError(f"{args.camera}: --resize-camera: camera is {cam.width}x{cam.height}, video "
                                  f"{vw}x{vh}: another aspect ratio (cropped, not resized?)")
         cam = cam.resized(vw, vh)
@@ -164,8 +166,7 @@ def run_track(args):
         what = f"the {side} half of {args.video}" if side else args.video
         hint = (" (side-by-side stereo? pass --stereo left or --stereo right)"
                 if not side and (info.width, info.height) == (2 * cam.width, cam.height) else
-                " (the calibrated stream resized? pass --resize-camera)"
-                if vw * cam.height == vh * cam.width else "")
+                " (the calibrated stream resized? pass --resize-camera)" if same_aspect else "")
         raise SurgiposeError(f"{args.camera}: camera is {cam.width}x{cam.height} but {what} is {vw}x{vh}{hint}")
     masks = MaskSource(args.masks, getattr(args, "mask_id", None), size=(cam.width, cam.height),
                        index_offset=getattr(args, "mask_index_offset", 0))
