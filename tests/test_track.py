@@ -1464,3 +1464,93 @@ def test_track_cli_a_shaft_seen_toward_its_vanishing_point_keeps_its_length(tmp_
                  "--smooth", "0"]) == 0
     summ = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summ["shaft_length_m"] == pytest.approx(0.30) and "0.3 m long" in summ["shaft_length_note"]
+
+
+def _exact_frame(builtin_tool, video, k=20):
+    """The cones, the mesh, frame k's mask and crops, and the true states of frames k - 1 and k."""
+    from surgipose.crop import make_views
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.mesh import MeshRenderer
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.track import TrackConfig
+
+    cam, paths = video
+    gt = read_csv(paths["gt"])
+    m = MaskSource(paths["masks"])[k]
+    cfg = TrackConfig()
+    views = make_views(cam, m, None, cfg.crop_size, cfg.full_size)
+    return (PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool)), MeshRenderer(builtin_tool), cam, m, views,
+            (gt.T_camera_shaft[k - 1], gt.q[k - 1]), (gt.T_camera_shaft[k], gt.q[k]))
+
+
+@pytest.mark.parametrize("crops,n_views", [("full", 1), ("both", 2)])
+def test_exact_mode_search_fits_its_crops_and_orders_the_starts(builtin_tool, video, monkeypatch, crops, n_views):
+    """The "exact" mode's search LM fits the whole-mask crop alone ("full") or both crops; "suspect" gives the
+    search's start first and the prediction second, "always" the one the mesh scores lower; bad names raise."""
+    import surgipose.track as tr
+    from surgipose.track import TrackConfig, _exact_start
+
+    cones, mesh, cam, m, (Ks, obs, _), prev, _ = _exact_frame(builtin_tool, video)
+    seen = []
+    real = tr.refine_lm
+    monkeypatch.setattr(tr, "refine_lm", lambda r, model, K, o, *a, **k: seen.append((r, len(K))) or
+                        real(r, model, K, o, *a, **k))
+    T_pred = prev[0].copy()
+    search = (prev[0].copy(), prev[1])
+    search[0][:3, 3] += np.array([0.001, 0.0, 0.0])          # the search model's own fit, 1 mm from the exact one
+    starts, so = _exact_start(cones, mesh, builtin_tool, Ks, obs, prev, T_pred, np.zeros(3), search,
+                              TrackConfig(exact_search_crops=crops))
+    assert seen == [(cones, n_views)] and so is not None and len(starts) == 2
+    np.testing.assert_allclose(starts[1][0], T_pred)                    # the prediction second
+    np.testing.assert_allclose(starts[0][0], prev[0] @ np.linalg.inv(search[0]) @ so[0])
+    seen.clear()
+    one, _ = _exact_start(cones, mesh, builtin_tool, Ks, obs, prev, T_pred, np.zeros(3), search,
+                          TrackConfig(exact_search_crops=crops, exact_prediction="always"))
+    assert len(one) == 1 and [r for r, _ in seen] == [cones, mesh, mesh]          # the search, then two costs
+    assert any(np.allclose(one[0][0], s[0]) for s in starts)
+    for bad in (dict(exact_search_crops="distal"), dict(exact_prediction="never")):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            _exact_start(cones, mesh, builtin_tool, Ks, obs, prev, T_pred, np.zeros(3), search, TrackConfig(**bad))
+
+
+@pytest.mark.parametrize("fallback", [True, False])
+def test_exact_mode_fits_the_prediction_where_the_search_start_ends_suspect(builtin_tool, video, monkeypatch,
+                                                                            fallback):
+    """A search state 12 mm off (its motion then moves the start 12 mm the wrong way) ends suspect; the plain
+    prediction is then fitted too and the lower cost wins, so the frame tracks near the truth (1.6 mm of
+    motion from the previous frame, within the mesh's 3 iterations). Without that second fit (the suspect
+    threshold never reached) the frame is lost."""
+    import surgipose.track as tr
+    from surgipose.track import TrackConfig, _one
+
+    cones, mesh, cam, m, views, prev, truth = _exact_frame(builtin_tool, video)
+    if not fallback:
+        monkeypatch.setattr(tr, "_suspect", lambda cfg, usual: np.inf)
+    off = prev[0].copy()
+    off[:3, 3] += np.array([0.012, 0.0, 0.0])
+    stage = {}
+    res = _one(cones, builtin_tool, cam, m, None, prev, None, TrackConfig(), False, stage, fine=mesh, mode="exact",
+               search=(off, prev[1]), usual_cost=1e-4, no_coarse=True, views=views)
+    if fallback:
+        assert res[0] == "tracked" and np.linalg.norm(res[1][:3, 3] - truth[0][:3, 3]) < 2e-3
+        assert stage["n_prediction_fits"] == stage["n_prediction_kept"] == 1
+    else:
+        assert res[0] == "lost" and "n_prediction_fits" not in stage
+
+
+def test_a_twin_is_compared_where_it_costs_no_more_than_the_track_over_a_costly_stretch():
+    """The twin's window is decided (not skipped) where the twin costs at most twin_usual_factor x the usual cost,
+    or x the track's own over the window when the whole stretch costs more than usual; a twin far worse than both
+    is not."""
+    from surgipose.track import TrackConfig, _twin_tracks_well
+
+    cfg = TrackConfig()
+    f = cfg.twin_usual_factor
+    usual, n = 1e-3, 10
+    assert _twin_tracks_well(f * usual * n * 0.99, 0.5 * usual * n, usual, n, cfg)         # under the usual cap
+    assert not _twin_tracks_well(f * usual * n * 1.01, usual * n, usual, n, cfg)           # over it, track usual
+    assert _twin_tracks_well(0.0149, 0.0145, 0.00096, n, cfg)     # both costly (dvrk needle pickup seed 4)
+    assert not _twin_tracks_well(f * 0.0145 * 1.01, 0.0145, 0.00096, n, cfg)               # far worse than both
+    assert _twin_tracks_well(1.0, 0.001, None, n, cfg)                                      # nothing usual yet

@@ -80,7 +80,10 @@ class TrackConfig:
                                        # for this many frames and the lower summed cost wins (0: off); those rows
                                        # are written when it is decided
     twin_gain: float = 0.9             # ... the twin replaces the track when its summed cost is below twin_gain x the track's
-    twin_usual_factor: float = 1.5     # ... and its mean cost at most this x the recent tracked frames' median
+    twin_usual_factor: float = 1.5     # ... and its mean cost at most this x the recent tracked frames' median, or x the
+                                       # track's own mean over the window where that is more (a noisy stretch costs both
+                                       # more: dvrk_model needle pickup seed 4, noisy masks, twin 1.03x the track, 1.04x the
+                                       # cap: the window went undecided and the whole video stayed the twin)
     twin_polish_iters: int = 15        # ... and only when, both refined to convergence (this many LM iterations)
                                        # on twin_check_frames of those frames, the twin still fits them better in
                                        # sum (0: no check) ...
@@ -138,6 +141,11 @@ class TrackConfig:
     # The last fine LM gives the reported and compared cost (joint re-checks and re-initialisations end with it too).
     fine_mode: str = "auto"
     agreement_min: float = 0.97
+    exact_search_crops: str = "full"   # "exact" mode: the crops the search renderer's LM fits ("full": the whole-mask
+                                       # crop alone, the shaft's motion, as the cones' wrist is not the meshes'; "both")
+    exact_prediction: str = "suspect"  # "exact" mode: when the plain prediction is also a start ("always": scored
+                                       # beside the search's start by the mesh, the cheaper wins; "suspect": fitted
+                                       # only where the fit from the search's start ends suspect, the lower cost wins)
     fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=1, w_prior_q=0.01))
     exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01, tol=1e-2))
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
@@ -426,7 +434,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             pending.append(row)
             if twin is not None and len(twin["rows"]) >= cfg.twin_frames:
                 usual = twin["usual"]
-                well = usual is None or twin["cost"] <= cfg.twin_usual_factor * usual * len(twin["rows"])   # tracks well
+                well = _twin_tracks_well(twin["cost"], twin["main"], usual, len(twin["rows"]), cfg)
                 if well and _twin_replaces(renderer, fine, model, camera,
                                            _twin_checks(pending, twin["rows"], m, fv, prev, twin["prev"], cfg, rgb),
                                            cfg, stage, twin["cost"] < cfg.twin_gain * twin["main"]):
@@ -454,6 +462,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     backfilled = int(stage.pop("n_backfilled", 0))
     colour_checks = int(stage.pop("n_twin_colour", 0))
     confirms = {"run": int(stage.pop("n_confirm", 0)), "kept": int(stage.pop("n_confirm_kept", 0))}
+    predictions = {"run": int(stage.pop("n_prediction_fits", 0)), "kept": int(stage.pop("n_prediction_kept", 0))}
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
@@ -461,6 +470,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             "backfilled_rows": backfilled,  # rows after re-initialisations replaced by the backward fit
             "twin_colour_checks": colour_checks,   # roll-twin windows decided with the frames' colour
             "confirmations": confirms,     # costly re-initialisations searched again, and the searches kept
+            "prediction_fits": predictions,   # "exact" mode: suspect fits fitted again from the plain prediction, and kept
             "lost_unsearched": unsearched,  # frames reported lost without a search (TrackConfig.lost_backoff_after)
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
@@ -606,8 +616,15 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 T_pred = start[0].copy()
                 T_pred[:3, 3] += step
                 if mode == "exact":
-                    T0, q0, so = _exact_start(renderer, fine, model, Ks, obs, start, T_pred, step, start_search, cfg)
-                    return finish(T0, q0, 0), so
+                    starts, so = _exact_start(renderer, fine, model, Ks, obs, start, T_pred, step, start_search, cfg)
+                    e = finish(*starts[0], 0)
+                    if len(starts) > 1 and (e is None or e[2] > _suspect(cfg, usual_cost)):
+                        e2 = finish(*starts[1], 0)        # the plain prediction, where the search's start ends suspect
+                        stage["n_prediction_fits"] = stage.get("n_prediction_fits", 0) + 1
+                        if e2 is not None and (e is None or e2[2] < e[2]):
+                            stage["n_prediction_kept"] = stage.get("n_prediction_kept", 0) + 1
+                            e = e2
+                    return e, so
                 if cfg.method == "lm":
                     res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(start[1]), cfg.lm)
                 else:
@@ -738,7 +755,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     status = "reinitialised" if ok else "lost"
     search_new = None
     if ok and mode == "exact":           # the search model's own fit here, so that the next frame has its motion
-        search_new = _converged(renderer, model, views, (T, q), cfg.lm)[1]
+        search_new = _converged(renderer, model, _search_views(views, cfg), (T, q), cfg.lm)[1]
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
 
 
@@ -822,6 +839,14 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
         return None
     return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
             float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
+
+
+def _twin_tracks_well(cost: float, main: float, usual: float | None, n: int, cfg: TrackConfig) -> bool:
+    """Whether the roll twin tracked beside the track over its window of ``n`` frames (summed cost ``cost``;
+    the track's ``main``) tracks well enough to be compared with it: at most ``cfg.twin_usual_factor`` x
+    what the video's frames usually cost (``usual`` per frame; None: not known yet, any cost), or x the
+    track's own where that is more (a noisy stretch costs both more)."""
+    return usual is None or cost <= cfg.twin_usual_factor * max(usual * n, main)
 
 
 def _twin_checks(pending, rows, mask, views, main, twin, cfg: TrackConfig, rgb=None) -> list:
@@ -967,7 +992,8 @@ def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mod
     ``views``: the frame's silhouette crops when the caller has them."""
     T2, q2 = roll_twin(T, q)
     views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
-    r = refine_lm(renderer, model, views[0], views[1], torch.tensor(T2), torch.tensor(q2), cfg.lm)
+    sK, sobs = _search_views(views, cfg) if mode == "exact" and fine is not None else views[:2]   # the twin's search state
+    r = refine_lm(renderer, model, sK, sobs, torch.tensor(T2), torch.tensor(q2), cfg.lm)
     if not r.ok[0]:
         return None
     S = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
@@ -981,31 +1007,47 @@ def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mod
             "main": 0.0, "rows": [], "first": first[:4]}
 
 
-def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg: TrackConfig):
-    """Start of the "exact" mode's LM -> (T, q, search state of this frame or None).
+def _search_views(views, cfg: TrackConfig):
+    """The crops the "exact" mode's search LM fits (``cfg.exact_search_crops``) of a frame's (Ks, obs, ...)
+    -> (Ks, obs): the whole-mask crop (:func:`surgipose.crop.make_views` puts it first) or both."""
+    if cfg.exact_search_crops not in ("full", "both"):
+        raise ValueError(f"unknown exact_search_crops '{cfg.exact_search_crops}' (full | both)")
+    n = 1 if cfg.exact_search_crops == "full" else len(views[0])
+    return views[0][:n], views[1][:n]
 
-    The search renderer's LM runs from its own previous fit (``search``), so its frame-to-frame
-    change is motion, not the offset of its model error; applied in the tool frame to the previous
-    exact state it is one candidate start, the constant-velocity prediction the other, and the fine
-    renderer's cost picks.  Without a previous search fit only the prediction is used (and the search
-    fit of this frame is made from it)."""
+
+def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg: TrackConfig):
+    """Starts of the "exact" mode's LM -> ([(T, q), ...]: the first is fitted, a second only where that
+    fit ends suspect; search state of this frame or None).
+
+    The search renderer's LM runs from its own previous fit (``search``; on the crops
+    ``cfg.exact_search_crops``), so its frame-to-frame change is motion, not the offset of its model
+    error; applied in the tool frame to the previous exact state it is one candidate start, the
+    constant-velocity prediction the other (``cfg.exact_prediction``: "always": the fine renderer's
+    cost on the distal crop orders the two; "suspect": the search's start first).  Without a previous
+    search fit only the prediction is used (and the search fit of this frame is made from it)."""
+    if cfg.exact_prediction not in ("always", "suspect"):
+        raise ValueError(f"unknown exact_prediction '{cfg.exact_prediction}' (always | suspect)")
     if search is not None:
         S0, qs0 = search[0].copy(), search[1]
         S0[:3, 3] += step
     else:
         S0, qs0 = T_pred, prev[1]
-    r = refine_lm(renderer, model, Ks, obs, torch.tensor(S0), torch.tensor(qs0), cfg.lm, terms=False)
+    sK, sobs = _search_views((Ks, obs), cfg)
+    r = refine_lm(renderer, model, sK, sobs, torch.tensor(S0), torch.tensor(qs0), cfg.lm, terms=False)
     if not r.ok[0]:
-        return T_pred, prev[1], None
+        return [(T_pred, prev[1])], None
     S1, qs1 = r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy()
     if search is None:
-        return T_pred, prev[1], (S1, qs1)
-    cands = [(T_pred, prev[1]), (prev[0] @ np.linalg.inv(search[0]) @ S1, prev[1] + (qs1 - search[1]))]
-    cost0 = replace(cfg.exact_lm, max_iters=0)
-    costs = [float(refine_lm(fine, model, Ks[-1:], obs[-1:], torch.tensor(T), torch.tensor(q), cost0,
-                             terms=False).history[0, 0]) for T, q in cands]          # judged on the distal crop (the wrist and jaws: where they differ)
-    T, q = cands[int(np.argmin(costs))]
-    return T, q, (S1, qs1)
+        return [(T_pred, prev[1])], (S1, qs1)
+    cands = [(prev[0] @ np.linalg.inv(search[0]) @ S1, prev[1] + (qs1 - search[1])), (T_pred, prev[1])]
+    if cfg.exact_prediction == "always":
+        cost0 = replace(cfg.exact_lm, max_iters=0)
+        order = cands[::-1]         # a tie goes to the prediction
+        costs = [float(refine_lm(fine, model, Ks[-1:], obs[-1:], torch.tensor(T), torch.tensor(q), cost0,
+                                 terms=False).history[0, 0]) for T, q in order]   # judged on the distal crop (the wrist and jaws: where they differ)
+        return [order[int(np.argmin(costs))]], (S1, qs1)
+    return cands, (S1, qs1)
 
 
 def usable_mask(m, cfg: TrackConfig):
