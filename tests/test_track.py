@@ -1496,13 +1496,14 @@ def test_exact_mode_search_fits_its_crops_and_orders_the_starts(builtin_tool, vi
     seen = []
     real = tr.refine_lm
     monkeypatch.setattr(tr, "refine_lm", lambda r, model, K, o, *a, **k: seen.append((r, len(K))) or
-                        real(r, model, K, o, *a, **k))
+                        seen_first.append(K[0] is Ks[0] and o[0] is obs[0]) or real(r, model, K, o, *a, **k))
+    seen_first = []
     T_pred = prev[0].copy()
     search = (prev[0].copy(), prev[1])
     search[0][:3, 3] += np.array([0.001, 0.0, 0.0])          # the search model's own fit, 1 mm from the exact one
     starts, so = _exact_start(cones, mesh, builtin_tool, Ks, obs, prev, T_pred, np.zeros(3), search,
                               TrackConfig(exact_search_crops=crops))
-    assert seen == [(cones, n_views)] and so is not None and len(starts) == 2
+    assert seen == [(cones, n_views)] and seen_first == [True] and so is not None and len(starts) == 2
     np.testing.assert_allclose(starts[1][0], T_pred)                    # the prediction second
     np.testing.assert_allclose(starts[0][0], prev[0] @ np.linalg.inv(search[0]) @ so[0])
     seen.clear()
