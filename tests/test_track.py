@@ -1555,3 +1555,23 @@ def test_a_twin_is_compared_where_it_costs_no_more_than_the_track_over_a_costly_
     assert _twin_tracks_well(0.0149, 0.0145, 0.00096, n, cfg)     # both costly (dvrk needle pickup seed 4)
     assert not _twin_tracks_well(f * 0.0145 * 1.01, 0.0145, 0.00096, n, cfg)               # far worse than both
     assert _twin_tracks_well(1.0, 0.001, None, n, cfg)                                      # nothing usual yet
+
+
+def test_unknown_exact_mode_options_raise_before_any_row(tmp_path, builtin_tool, video):
+    """A bad exact-mode option stops track_frames before the first frame's search writes a row."""
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.mesh import MeshRenderer
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.track import TrackConfig, track_frames
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    ms = MaskSource(paths["masks"])
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    for bad in (dict(exact_search_crops="distal"), dict(exact_prediction="never")):
+        out = tmp_path / f"{next(iter(bad))}.csv"
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 3), lambda i: ms[i], out,
+                         TrackConfig(fine_mode="exact", **bad), fine=MeshRenderer(builtin_tool))
+        assert not out.exists() or len(out.read_text().splitlines()) <= 1

@@ -187,6 +187,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             mode = "hybrid" if cached_agreement(renderer, fine, model) >= cfg.agreement_min else "exact"
         if mode not in ("hybrid", "exact"):
             raise ValueError(f"unknown fine_mode '{cfg.fine_mode}' (auto | hybrid | exact)")
+        if mode == "exact":
+            _check_exact(cfg)            # before the first frame's search, not on the frame after it
     out_csv = Path(out_csv)
     done, prev = set(), initial   # initial: optional (T_camera_shaft, q) to warm-start the first frame
     if resume and out_csv.is_file():
@@ -1007,11 +1009,17 @@ def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mod
             "main": 0.0, "rows": [], "first": first[:4]}
 
 
+def _check_exact(cfg: TrackConfig):
+    """ValueError where the "exact" mode's options (``exact_search_crops``, ``exact_prediction``) are unknown."""
+    if cfg.exact_search_crops not in ("full", "both"):
+        raise ValueError(f"unknown exact_search_crops '{cfg.exact_search_crops}' (full | both)")
+    if cfg.exact_prediction not in ("always", "suspect"):
+        raise ValueError(f"unknown exact_prediction '{cfg.exact_prediction}' (always | suspect)")
+
+
 def _search_views(views, cfg: TrackConfig):
     """The crops the "exact" mode's search LM fits (``cfg.exact_search_crops``) of a frame's (Ks, obs, ...)
     -> (Ks, obs): the whole-mask crop (:func:`surgipose.crop.make_views` puts it first) or both."""
-    if cfg.exact_search_crops not in ("full", "both"):
-        raise ValueError(f"unknown exact_search_crops '{cfg.exact_search_crops}' (full | both)")
     n = 1 if cfg.exact_search_crops == "full" else len(views[0])
     return views[0][:n], views[1][:n]
 
@@ -1026,8 +1034,7 @@ def _exact_start(renderer, fine, model, Ks, obs, prev, T_pred, step, search, cfg
     constant-velocity prediction the other (``cfg.exact_prediction``: "always": the fine renderer's
     cost on the distal crop orders the two; "suspect": the search's start first).  Without a previous
     search fit only the prediction is used (and the search fit of this frame is made from it)."""
-    if cfg.exact_prediction not in ("always", "suspect"):
-        raise ValueError(f"unknown exact_prediction '{cfg.exact_prediction}' (always | suspect)")
+    _check_exact(cfg)
     if search is not None:
         S0, qs0 = search[0].copy(), search[1]
         S0[:3, 3] += step
