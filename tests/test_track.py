@@ -1575,3 +1575,72 @@ def test_unknown_exact_mode_options_raise_before_any_row(tmp_path, builtin_tool,
             track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 3), lambda i: ms[i], out,
                          TrackConfig(fine_mode="exact", **bad), fine=MeshRenderer(builtin_tool))
         assert not out.exists() or len(out.read_text().splitlines()) <= 1
+
+
+@pytest.mark.parametrize("bridge", [3, 0])
+def test_a_frame_after_a_mask_gap_starts_from_the_velocity_over_the_gap(tmp_path, builtin_tool, video, monkeypatch,
+                                                                       bridge):
+    """Frames 6 and 7 have no mask: frame 8 starts from frame 5's state moved by 3 x its last step, with the
+    search state of frame 5 ("exact" mode), and frame 9 from the mean step over the gap (gap_bridge 0: unmoved)."""
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.mesh import MeshRenderer
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, seen = [], {}
+
+    def mask(i):
+        now.append(i)
+        return None if i in (6, 7) else ms[i]
+
+    one = trk._one
+
+    def spy(renderer, model, camera, m, rgb, prev, vel, cfg, *a, **k):
+        res = one(renderer, model, camera, m, rgb, prev, vel, cfg, *a, **k)
+        if not k.get("no_coarse"):
+            seen[now[-1]] = (prev, vel, a[5] if len(a) > 5 else k.get("search"), res)
+        return res
+
+    monkeypatch.setattr(trk, "_one", spy)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, backfill=0, joint_recheck_every=0, gap_bridge=bridge, read_ahead=0,
+                          fine_mode="exact", report_sd=False)
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 10), mask, tmp_path / "k.csv", cfg,
+                     initial=(gt.T_camera_shaft[0], gt.q[0]), fine=MeshRenderer(builtin_tool))
+    st = list(read_csv(tmp_path / "k.csv").extras["status"])
+    assert st[6:8] == ["no_mask"] * 2 and st[4] == st[5] == "tracked", st
+    T5 = seen[5][3][1]
+    prev8, vel8, search8, res8 = seen[8]
+    np.testing.assert_array_equal(prev8[0], T5)                  # frame 5's state is frame 8's start
+    step = T5[:3, 3] - seen[4][3][1][:3, 3]                      # frame 5's own step
+    if bridge:
+        np.testing.assert_allclose(trk._motion(vel8, 0.0)[0], 3 * step, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(search8[0], seen[5][3][7][0])      # frame 5's search state
+        assert res8[0] == "tracked"
+        np.testing.assert_allclose(trk._motion(seen[9][1], 0.0)[0], (res8[1][:3, 3] - T5[:3, 3]) / 3,
+                                   rtol=1e-9, atol=1e-12)
+    else:
+        assert vel8 is None and search8 is None
+
+
+def test_scaled_vel_scales_the_steps_and_keeps_the_rotation():
+    import surgipose.track as trk
+    from surgipose.geometry import rotvec_to_matrix
+
+    Tn, Tb = np.eye(4), np.eye(4)
+    Tn[:3, 3], Tb[:3, 3] = [0.01, 0.02, 0.1], [0.0, 0.02, 0.098]
+    Tb[:3, :3] = rotvec_to_matrix([0.0, 0.1, 0.0])
+    qn, qb = np.array([0.1, 0.2, -0.1]), np.array([0.0, 0.1, -0.1])
+    Tn2, Tk, qn2, qk = trk._scaled_vel((Tn, Tb, qn, qb), 2.5)
+    assert Tn2 is Tn and qn2 is qn
+    np.testing.assert_allclose(Tn[:3, 3] - Tk[:3, 3], 2.5 * (Tn[:3, 3] - Tb[:3, 3]))
+    np.testing.assert_allclose(qn - qk, 2.5 * (qn - qb))
+    np.testing.assert_array_equal(Tk[:3, :3], Tb[:3, :3])
+    step, qstep = trk._motion(trk._scaled_vel((Tn, Tb, qn, qb), 0.5), 1.0)
+    np.testing.assert_allclose(step, 0.5 * (Tn[:3, 3] - Tb[:3, 3]))
+    np.testing.assert_allclose(qstep, 0.5 * (qn - qb))

@@ -118,6 +118,10 @@ class TrackConfig:
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
                                        # mask, and a good frame before them, waits for the next frame before the
                                        # coarse search like one right after a good frame (0: never)
+    gap_bridge: int = 3                # a frame after up to this many frames without a mask starts from the constant-
+                                       # velocity prediction over the gap (and, "exact" mode, the search state), not
+                                       # from the last state unmoved (0: never; the 1200-frame dvrk_model video: 3 of
+                                       # its 12 coarse searches followed a one-frame gap, whose unmoved start fit badly)
     jump_deg: float = 20.0             # a re-initialisation right after a tracked frame that moves the shaft by more
     jump_joint_deg: float = 30.0       # than this, a joint (dVRK values) by more than this or the tip by more than
     jump_mm: float = 10.0              # this, and fits worse than a suspect frame, is "lost" (the next frame starts
@@ -285,7 +289,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             # fv: this frame's crops, made once (silhouette fits; the colour crop is per call)
             if m is None:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
-                vel = search = None
+                # (the velocity and search state stay: the next frame may bridge the gap, TrackConfig.gap_bridge)
                 was_suspect = False
                 if twin is not None:
                     twin["gap"] = True
@@ -315,6 +319,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 checks0 = stage.get("n_joint_checks", 0)
                 kept0 = stage.get("n_joint_kept", 0)
                 consecutive = prev is not None and prev_ok == idx - 1
+                # the frames since prev_ok all had no mask (vel, search: still those of prev_ok): bridged
+                bridge = (not consecutive and vel is not None and prev_ok is not None
+                          and idx - prev_ok <= 1 + cfg.gap_bridge)
                 # a noisy video's search answer at the frame before: this frame's second start
                 answer = deferred[1] if deferred is not None and deferred[0] == idx - 1 and consecutive else None
                 usual = max(med, cfg.recent_floor) if recent else None
@@ -324,9 +331,11 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 waiting = idx - last_init <= cfg.rot_prior_after       # the priors wait after a fresh start
                 cfg_f = cfg if waiting else held
                 before = prev if consecutive else None       # the state this frame follows (for a re-acquisition)
+                vel_f = _scaled_vel(vel, idx - prev_ok) if bridge else vel if consecutive else None
+                search_f = search if consecutive or bridge else None
                 status, T, q, loss, iou, nit, ran, search_new = _one(
-                    renderer, model, camera, m, img, prev, vel, cfg_f, allow, stage, jc, fine,
-                    mode, search if consecutive else None, usual, glitch_ok=consecutive and not was_suspect,
+                    renderer, model, camera, m, img, prev, vel_f, cfg_f, allow, stage, jc, fine,
+                    mode, search_f, usual, glitch_ok=consecutive and not was_suspect,
                     jump_guard=consecutive,
                     suspect_ok=(prev is not None and prev_ok is not None and 1 < idx - prev_ok <= 1 + cfg.gap_grace
                                 and not was_suspect),
@@ -340,8 +349,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
                     # explains the frame better (the free fit wandered along a near tie)
-                    h = _one(renderer, model, camera, m, img, prev, vel, held, False, stage,
-                             False, fine, mode, search if consecutive else None, None, no_coarse=True, views=fv,
+                    h = _one(renderer, model, camera, m, img, prev, vel_f, held, False, stage,
+                             False, fine, mode, search_f, None, no_coarse=True, views=fv,
                              predict_q=clean)
                     if h[0] == "tracked" and h[3] < loss:
                         status, T, q, loss, iou, nit, search_new = *h[:5], nit + h[5], h[7]
@@ -379,8 +388,10 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                                    else cfg.recheck_every)
                 # constant velocity only between consecutive tracked frames (never across a gap or a
                 # re-initialisation, where the difference is a jump, not motion)
-                vel = (T, prev[0], q, prev[1]) if (status == "tracked" and not glitch and prev is not None
-                                       and prev_ok == idx - 1) else None
+                # (across a bridged gap: its mean step)
+                vel = (_scaled_vel((T, prev[0], q, prev[1]), 1.0 / (idx - prev_ok))
+                       if (status == "tracked" and not glitch and prev is not None
+                           and (consecutive or bridge)) else None)
                 if T is not None and status != "lost" and not glitch:
                     prev = (T, q)
                     prev_ok = idx
@@ -770,6 +781,15 @@ def _motion(vel, q_velocity: float):
         return np.zeros(3), None
     qstep = q_velocity * (np.asarray(vel[2]) - np.asarray(vel[3])) if q_velocity > 0 else None
     return vel[0][:3, 3] - vel[1][:3, 3], qstep
+
+
+def _scaled_vel(vel, k: float):
+    """``vel`` (T now, T before, q now, q before) with the translation and joint steps scaled by ``k`` (the
+    rotation is not predicted, :func:`_motion`): the prediction over ``k`` frames, or a step over ``1/k``."""
+    Tn, Tb, qn, qb = vel
+    Tk = np.array(Tb, dtype=float)
+    Tk[:3, 3] = Tn[:3, 3] - k * (Tn[:3, 3] - Tb[:3, 3])
+    return Tn, Tk, qn, np.asarray(qn) - k * (np.asarray(qn) - np.asarray(qb))
 
 
 def _stepped(state, qstep, limits):
