@@ -240,3 +240,31 @@ def test_pitch_swaps_keep_the_distal_links_in_place(setup):
         np.testing.assert_allclose(T @ fk["tooltip"], Tg @ fk0["tooltip"], atol=1e-12)
         ang = math.degrees(math.acos(np.clip(T[:3, 2] @ Tg[:3, 2], -1, 1)))
         assert ang == pytest.approx(abs(math.degrees(d)), abs=1e-6)      # the shaft did turn
+
+
+def test_cascade_scores_rescore_each_cells_best_at_full_size(setup):
+    """The prescore keeps each cell's ``prescore_keep`` best (at the small size) and gives them their
+    full-size score exactly; with it off, every hypothesis has its full-size score.  The full-size
+    winner survives the prescore on these frames (what the search needs of it)."""
+    from dataclasses import replace
+
+    import torch
+    from surgipose.coarse import CoarseConfig, _cascade_scores, _cells, line_hypotheses
+    from surgipose.crop import make_views
+
+    model, r, cam = setup
+    cfg = CoarseConfig()
+    sw = replace(cfg.weights, rgb=0.0)
+    for _, _, fr in _frames(model, cam, 2, seed=5):
+        Ts, qs = line_hypotheses(model, cam, fr.mask, cfg)
+        win = make_views(cam, fr.mask, None, cfg.refine_size, cfg.full_size)[2][0]
+        full = _cascade_scores(r, cam, fr.mask, None, win, Ts, qs, replace(cfg, prescore_size=0), sw, torch.float32)
+        assert np.isfinite(full).all()
+        cas = _cascade_scores(r, cam, fr.mask, None, win, Ts, qs, replace(cfg, prescore_keep=5), sw, torch.float32)
+        kept = np.isfinite(cas)
+        np.testing.assert_allclose(cas[kept], full[kept], rtol=1e-6)
+        cell = _cells(Ts)
+        assert np.bincount(cell[kept], minlength=cell.max() + 1).max() <= 5
+        assert (np.bincount(cell[kept], minlength=cell.max() + 1) >= np.minimum(np.bincount(cell), 1)).all()
+        assert 0.02 < kept.mean() < 0.2
+        assert kept[np.argmin(full)]

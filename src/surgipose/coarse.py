@@ -38,6 +38,9 @@ from .render.base import RenderSettings
 class CoarseConfig:
     mode: str = "fast"                 # fast | paper
     score_size: int = 48
+    prescore_size: int = 32            # all hypotheses are scored at this size first, and the best prescore_keep
+    prescore_keep: int = 20            # of each shaft-direction / depth cell (_cells) again at score_size (0: all at
+                                       # score_size)
     score_tail: float = 1e-3           # the hypotheses' soft edges drawn down to this coverage (0: all; 1e-3
                                        # ranks 12,600 hypotheses alike at 1.2-1.4x the speed)
     score_rgb: bool = False            # rank hypotheses by silhouette + colour (SSIM: slow) or silhouette only
@@ -349,10 +352,8 @@ def _coarse_once(renderer, model, camera, mask, image, cfg: CoarseConfig, fine, 
             raise ValueError("no valid coarse hypothesis (every one puts the tool behind the camera)")
         sw = cfg.weights if cfg.score_rgb else replace(cfg.weights, rgb=0.0)
         img_s = image if cfg.score_rgb else None
-        obs, K, _ = make_observation(camera, mask, img_s, wins[0] if cfg.score_window == "full" else win,
-                                     cfg.score_size, dtype)
-        scores = score(renderer, obs, K, torch.tensor(Ts, dtype=dtype), torch.tensor(qs, dtype=dtype), sw,
-                       tail=cfg.score_tail).numpy()
+        scores = _cascade_scores(renderer, camera, mask, img_s, wins[0] if cfg.score_window == "full" else win,
+                                 Ts, qs, cfg, sw, dtype)
         refined = []
         if cfg.batch_n > 0 and getattr(renderer, "has_gauss_newton", False):
             # batched Levenberg-Marquardt on the best few of every shaft-direction / depth cell: a
@@ -576,15 +577,46 @@ def _distinct(T1, q1, T2, q2, mm: float = 2.0, deg: float = 5.0) -> bool:
                 or np.degrees(np.abs(np.asarray(q1) - np.asarray(q2))).max() > deg)
 
 
-def _stratified(Ts: np.ndarray, scores: np.ndarray, per_cell: int, n: int) -> np.ndarray:
-    """Indices of up to ``n`` hypotheses: the ``per_cell`` best distinct ones of every cell of shaft
-    direction (15 deg bins of inclination and of image direction) x depth (5 mm bins of the shaft
-    origin), taken round-robin (every cell's best, in score order, then every cell's second, ...)."""
+def _cascade_scores(renderer, camera, mask, image, window, Ts, qs, cfg: CoarseConfig, weights, dtype) -> np.ndarray:
+    """Forward-only scores of the hypotheses on ``window`` at ``cfg.score_size``: with
+    ``cfg.prescore_size`` (smaller), all are scored at that size first and only the best
+    ``cfg.prescore_keep`` of every :func:`_cells` cell (the cells :func:`_stratified` draws from)
+    again at full size; the others score inf."""
+    def at(size, idx):
+        obs, K, _ = make_observation(camera, mask, image, window, size, dtype)
+        return score(renderer, obs, K, torch.tensor(Ts[idx], dtype=dtype), torch.tensor(qs[idx], dtype=dtype),
+                     weights, tail=cfg.score_tail).numpy()
+
+    if not 0 < cfg.prescore_size < cfg.score_size:
+        return at(cfg.score_size, slice(None))
+    pre = at(cfg.prescore_size, slice(None))
+    cell = _cells(Ts)
+    order = np.argsort(pre, kind="stable")
+    rank = np.empty(len(order), np.int64)
+    ranked_cells = cell[order]
+    for c in np.unique(cell):          # each hypothesis' rank within its cell
+        m = ranked_cells == c
+        rank[order[m]] = np.arange(int(m.sum()))
+    keep = np.nonzero(rank < max(cfg.prescore_keep, 1))[0]
+    out = np.full(len(Ts), np.inf)
+    out[keep] = at(cfg.score_size, keep)
+    return out
+
+
+def _cells(Ts: np.ndarray) -> np.ndarray:
+    """Cell index of each hypothesis: shaft direction (15 deg bins of inclination and of image
+    direction) x depth (5 mm bins of the shaft origin)."""
     d = Ts[:, :3, 2]
     inc = np.degrees(np.arcsin(np.clip(d[:, 2], -1, 1)))
     az = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
     key = np.stack([np.round(inc / 15), np.round(az / 15) % 24, np.round(Ts[:, 2, 3] / 0.005)], 1).astype(np.int64)
-    _, cell = np.unique(key, axis=0, return_inverse=True)
+    return np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
+
+
+def _stratified(Ts: np.ndarray, scores: np.ndarray, per_cell: int, n: int) -> np.ndarray:
+    """Indices of up to ``n`` hypotheses: the ``per_cell`` best distinct ones of every :func:`_cells`
+    cell, taken round-robin (every cell's best, in score order, then every cell's second, ...)."""
+    cell = _cells(Ts)
     order = np.argsort(scores)
     ranked = []                              # (rank within its cell, score, index)
     for c in np.unique(cell):
