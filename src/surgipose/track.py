@@ -386,12 +386,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     last_coarse = idx
                     recheck_gap = (min(2 * recheck_gap, cfg.recheck_max) if status == "tracked"
                                    else cfg.recheck_every)
-                # constant velocity only between consecutive tracked frames (never across a gap or a
-                # re-initialisation, where the difference is a jump, not motion)
-                # (across a bridged gap: its mean step)
-                vel = (_scaled_vel((T, prev[0], q, prev[1]), 1.0 / (idx - prev_ok))
-                       if (status == "tracked" and not glitch and prev is not None
-                           and (consecutive or bridge)) else None)
+                # constant velocity only between consecutive tracked frames or across a bridged mask gap (its
+                # mean step); never across a re-initialisation, where the difference is a jump, not motion
+                vel = None
+                if status == "tracked" and not glitch and prev is not None and (consecutive or bridge):
+                    vel = (T, prev[0], q, prev[1])
+                    if bridge:
+                        vel = _scaled_vel(vel, 1.0 / (idx - prev_ok))
                 if T is not None and status != "lost" and not glitch:
                     prev = (T, q)
                     prev_ok = idx
