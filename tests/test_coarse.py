@@ -258,12 +258,14 @@ def test_cascade_scores_rescore_each_cells_best_at_full_size(setup):
     for _, _, fr in _frames(model, cam, 2, seed=5):
         Ts, qs = line_hypotheses(model, cam, fr.mask, cfg)
         win = make_views(cam, fr.mask, None, cfg.refine_size, cfg.full_size)[2][0]
-        full = _cascade_scores(r, cam, fr.mask, None, win, Ts, qs, replace(cfg, prescore_size=0), sw, torch.float32)
+        cell = _cells(Ts)
+        full = _cascade_scores(r, cam, fr.mask, None, win, Ts, qs, cell, replace(cfg, prescore_size=0), sw,
+                               torch.float32)
         assert np.isfinite(full).all()
-        cas = _cascade_scores(r, cam, fr.mask, None, win, Ts, qs, replace(cfg, prescore_keep=5), sw, torch.float32)
+        cas = _cascade_scores(r, cam, fr.mask, None, win, Ts, qs, cell, replace(cfg, prescore_keep=5), sw,
+                              torch.float32)
         kept = np.isfinite(cas)
         np.testing.assert_allclose(cas[kept], full[kept], rtol=1e-6)
-        cell = _cells(Ts)
         assert np.bincount(cell[kept], minlength=cell.max() + 1).max() <= 5
         assert (np.bincount(cell[kept], minlength=cell.max() + 1) >= np.minimum(np.bincount(cell), 1)).all()
         assert 0.02 < kept.mean() < 0.2

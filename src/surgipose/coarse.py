@@ -352,13 +352,14 @@ def _coarse_once(renderer, model, camera, mask, image, cfg: CoarseConfig, fine, 
             raise ValueError("no valid coarse hypothesis (every one puts the tool behind the camera)")
         sw = cfg.weights if cfg.score_rgb else replace(cfg.weights, rgb=0.0)
         img_s = image if cfg.score_rgb else None
+        cell = _cells(Ts)
         scores = _cascade_scores(renderer, camera, mask, img_s, wins[0] if cfg.score_window == "full" else win,
-                                 Ts, qs, cfg, sw, dtype)
+                                 Ts, qs, cell, cfg, sw, dtype)
         refined = []
         if cfg.batch_n > 0 and getattr(renderer, "has_gauss_newton", False):
             # batched Levenberg-Marquardt on the best few of every shaft-direction / depth cell: a
             # good hypothesis in the right cell can score worse than thousands of wrong ones
-            sel = _stratified(Ts, scores, cfg.batch_per_cell, cfg.batch_n)
+            sel = _stratified(Ts, scores, cell, cfg.batch_per_cell, cfg.batch_n)
             Kb, vb, _ = make_views(camera, mask, None, cfg.batch_size, cfg.batch_size, dtype=dtype)
             Tb, qb, cb = refine_lm_batch(renderer, model, Kb, vb, Ts[sel], qs[sel], LMConfig(max_iters=cfg.batch_iters))
             order = _diverse(Tb, np.argsort(cb), cfg.polish_k, min_mm=2.0, min_deg=5.0)
@@ -577,11 +578,12 @@ def _distinct(T1, q1, T2, q2, mm: float = 2.0, deg: float = 5.0) -> bool:
                 or np.degrees(np.abs(np.asarray(q1) - np.asarray(q2))).max() > deg)
 
 
-def _cascade_scores(renderer, camera, mask, image, window, Ts, qs, cfg: CoarseConfig, weights, dtype) -> np.ndarray:
+def _cascade_scores(renderer, camera, mask, image, window, Ts, qs, cell, cfg: CoarseConfig, weights,
+                    dtype) -> np.ndarray:
     """Forward-only scores of the hypotheses on ``window`` at ``cfg.score_size``: with
     ``cfg.prescore_size`` (smaller), all are scored at that size first and only the best
-    ``cfg.prescore_keep`` of every :func:`_cells` cell (the cells :func:`_stratified` draws from)
-    again at full size; the others score inf."""
+    ``cfg.prescore_keep`` of every cell (``cell``: :func:`_cells` of ``Ts``, which :func:`_stratified`
+    draws from) again at full size; the others score inf."""
     def at(size, idx):
         obs, K, _ = make_observation(camera, mask, image, window, size, dtype)
         return score(renderer, obs, K, torch.tensor(Ts[idx], dtype=dtype), torch.tensor(qs[idx], dtype=dtype),
@@ -590,7 +592,6 @@ def _cascade_scores(renderer, camera, mask, image, window, Ts, qs, cfg: CoarseCo
     if not 0 < cfg.prescore_size < cfg.score_size:
         return at(cfg.score_size, slice(None))
     pre = at(cfg.prescore_size, slice(None))
-    cell = _cells(Ts)
     order = np.argsort(pre, kind="stable")
     rank = np.empty(len(order), np.int64)
     ranked_cells = cell[order]
@@ -613,13 +614,14 @@ def _cells(Ts: np.ndarray) -> np.ndarray:
     return np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
 
 
-def _stratified(Ts: np.ndarray, scores: np.ndarray, per_cell: int, n: int) -> np.ndarray:
-    """Indices of up to ``n`` hypotheses: the ``per_cell`` best distinct ones of every :func:`_cells`
-    cell, taken round-robin (every cell's best, in score order, then every cell's second, ...)."""
-    cell = _cells(Ts)
+def _stratified(Ts: np.ndarray, scores: np.ndarray, cell: np.ndarray, per_cell: int, n: int) -> np.ndarray:
+    """Indices of up to ``n`` scored hypotheses: the ``per_cell`` best distinct ones of every cell
+    (``cell``: :func:`_cells` of ``Ts``), taken round-robin (every cell's best, in score order, then every
+    cell's second, ...); one left unscored by the prescore (inf) is never taken."""
     order = np.argsort(scores)
+    order = order[np.isfinite(scores[order])]
     ranked = []                              # (rank within its cell, score, index)
-    for c in np.unique(cell):
+    for c in np.unique(cell[order]):
         members = order[cell[order] == c]
         ranked += [(k, scores[i], i) for k, i in enumerate(_diverse(Ts, members[: 20 * per_cell], per_cell,
                                                                      min_mm=2.0, min_deg=10.0))]
