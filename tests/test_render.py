@@ -321,6 +321,46 @@ def test_lm_joint_prior_holds_joints(tool):
     assert torch.equal(bare.loss, free.loss) and np.array_equal(bare.history, free.history)
 
 
+def test_lm_max_tries_bounds_the_rejected_steps(tool):
+    """LMConfig.max_tries: an iteration tries at most that many damped steps; where none lowers the
+    cost the fit ends "converged" at its start.  A renderer whose every state but the start costs more
+    draws the start once (both crops) and then exactly max_tries steps; one that lowers the cost on
+    the last allowed try is taken."""
+    from surgipose.crop import make_views
+    from surgipose.refine import LMConfig, refine_lm
+
+    cam, Tgt, qgt = _scene(tool)
+    mask = mesh_mask(tool, Tgt, qgt, cam.K, cam.height, cam.width, max_faces=None)
+    Ks, obs, _ = make_views(cam, mask, None, 128, 96)
+    r = tool_renderer(tool)
+    T0, q0 = Tgt.copy(), qgt + np.array([0.0, 0.1, -0.1])
+
+    class Worse:
+        """Every state after the start costs 1 more than it does (its steps are rejected) until the
+        call ``good_from`` on."""
+        has_gauss_newton, calls, good_from = True, 0, 10 ** 9
+
+        def gauss_newton(self, *a, **k):
+            Worse.calls += 1
+            JtJ, Jtr, cost, alpha = r.gauss_newton(*a, **k)
+            bad = len(Ks) < Worse.calls < Worse.good_from
+            return JtJ, Jtr, cost + (1.0 if bad else 0.0), alpha
+
+    for tries in (1, 3, 6):
+        Worse.calls, Worse.good_from = 0, 10 ** 9
+        out = refine_lm(Worse(), tool, Ks, obs, torch.tensor(T0), torch.tensor(q0),
+                        LMConfig(max_iters=5, tol=0.0, max_tries=tries))
+        assert out.reason[0] == "converged" and out.iterations[0] == 1
+        assert Worse.calls == len(Ks) * (1 + tries)
+        assert np.array_equal(out.T_camera_shaft[0].numpy(), T0) and np.allclose(out.q[0].numpy(), q0)
+        # the same fit whose last allowed try improves: it moves on (and the joints toward the truth)
+        Worse.calls, Worse.good_from = 0, len(Ks) * tries + 1
+        out = refine_lm(Worse(), tool, Ks, obs, torch.tensor(T0), torch.tensor(q0),
+                        LMConfig(max_iters=1, tol=0.0, max_tries=tries))
+        assert Worse.calls == len(Ks) * (1 + tries)
+        assert np.abs(out.q[0].numpy() - qgt).max() < np.abs(q0 - qgt).max()
+
+
 def test_lm_rotation_prior_holds_the_rotation(tool):
     """LMConfig.w_prior_rot pulls the shaft rotation toward the start's: none lets the image turn a
     start 0.06 rad off back to the truth, a huge weight keeps it, a middling one lands in between and

@@ -236,6 +236,8 @@ class LMConfig:
     max_iters: int = 8
     lam0: float = 1e-3
     tol: float = 1e-7                 # stop when the relative cost decrease is below tol
+    max_tries: int = 3                # steps tried per iteration (the damping x10 after each rejected one); none
+                                      # improving the cost ends the fit ("converged")
     jacobian: str = "analytic"        # "analytic" (renderers with a Gauss-Newton kernel) or "fd"
     w_prior_q: float = 0.0            # weight of |q - q_ref|^2 (rad^2): holds joints the image cannot see
     w_prior_rot: float = 0.0          # weight of |log(R R_ref^T)|^2 (rad^2): holds the shaft rotation near its start
@@ -425,7 +427,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 ne = lm_eval(Tc, qc, True)[0]
             JtJ, g = ne
             improved = False
-            for _ in range(6):
+            for _ in range(cfg.max_tries):
                 A = JtJ + lam * np.diag(np.maximum(np.diag(JtJ), 1e-12))
                 try:
                     dx = -np.linalg.solve(A, g)
