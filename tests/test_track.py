@@ -1644,3 +1644,64 @@ def test_scaled_vel_scales_the_steps_and_keeps_the_rotation():
     step, qstep = trk._motion(trk._scaled_vel((Tn, Tb, qn, qb), 0.5), 1.0)
     np.testing.assert_allclose(step, 0.5 * (Tn[:3, 3] - Tb[:3, 3]))
     np.testing.assert_allclose(qstep, 0.5 * (qn - qb))
+
+
+@pytest.mark.parametrize("deep,reachable,exact", [(30, True, True), (30, False, True), (0, True, True),
+                                                  (30, True, False)])
+def test_a_suspect_fit_is_refined_further_before_a_coarse_search(tmp_path, builtin_tool, video, monkeypatch, deep,
+                                                                 reachable, exact):
+    """The per-frame LM of frames 6 and 7 ends 0.5 mm off (no iterations; frame 6's start moved): frame 6 is
+    kept as it is (one suspect frame after a good one), frame 7's deep fit (TrackConfig.deep_iters)
+    fits as well as the frames before and is kept as tracked, without the coarse search.  Where the deep fit
+    cannot get under the suspect threshold, with deep_iters 0, or outside the "exact" mode (``exact``
+    False: the search renderer alone), the coarse search runs."""
+    from dataclasses import replace
+
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, coarse = [], []
+    mask = _recording(ms, now)
+    refine_lm, coarse_estimate, suspect = trk.refine_lm, trk.coarse_estimate, trk._suspect
+    per_frame = trk.TrackConfig().lm.max_iters
+
+    def lm(renderer, model, Ks, obs, T, q, cfg, **k):
+        if now[-1] in (6, 7) and cfg.max_iters == per_frame:        # the per-frame fit stops short
+            T = torch.as_tensor(T).clone()
+            T[0, 3] += 0.5e-3 if now[-1] == 6 else 0.0       # (frame 7's start: frame 6's velocity moves it on)
+            cfg = replace(cfg, max_iters=0)
+        return refine_lm(renderer, model, Ks, obs, T, q, cfg, **k)
+
+    def search(*a, **k):
+        coarse.append(now[-1])
+        return coarse_estimate(*a, **k)
+
+    monkeypatch.setattr(trk, "refine_lm", lm)
+    monkeypatch.setattr(trk, "coarse_estimate", search)
+    if not reachable:     # frame 7's threshold under what any fit there costs
+        monkeypatch.setattr(trk, "_suspect", lambda cfg, usual: 1e-12 if now[-1] == 7 else suspect(cfg, usual))
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, backfill=0, joint_recheck_every=0, read_ahead=0, report_sd=False,
+                          lost_factor=1e12, recheck_every=1, deep_iters=deep, fine_mode="exact")
+    fine = None
+    if exact:
+        from surgipose.render.mesh import MeshRenderer
+        fine = MeshRenderer(builtin_tool)
+    summary = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 9), mask, tmp_path / "k.csv", cfg,
+                               initial=(gt.T_camera_shaft[0], gt.q[0]), fine=fine)
+    assert summary["refine_mode"] == ("exact" if exact else "search renderer only")
+    est = read_csv(tmp_path / "k.csv")
+    st = list(est.extras["status"])
+    assert st[6] == "tracked" and est.extras["loss"][6] > est.extras["loss"][5]       # frame 6 as it was
+    if deep and reachable and exact:
+        assert summary["deep_fits"] == {"run": 1, "kept": 1} and coarse == [] and st[7] == "tracked"
+        loss = est.extras["loss"]
+        assert loss[7] < 0.2 * loss[6] and loss[7] < 1.5 * np.max(loss[:6])     # as well as any tracked frame
+    else:
+        assert summary["deep_fits"] == {"run": 1 if deep and exact else 0, "kept": 0} and coarse == [7]

@@ -122,6 +122,12 @@ class TrackConfig:
                                        # velocity prediction over the gap (and, "exact" mode, the search state), not
                                        # from the last state unmoved (0: never; the 1200-frame dvrk_model video: 3 of
                                        # its 12 coarse searches followed a one-frame gap, whose unmoved start fit badly)
+    deep_iters: int = 30               # "exact" mode: a suspect fit is first refined further from where it ended (the
+    deep_tol: float = 1e-4             # mesh on both crops, this many LM iterations to this tolerance) and kept, without
+                                       # the coarse search, where that brings it under the suspect threshold: 4 of the 5
+                                       # searches after the first frame of the 1200-frame dvrk_model seed-5 video found
+                                       # the track's own state better converged (0: off; the "hybrid" mode measured no
+                                       # gain: built-in bench seeds 1-4, re-initialisations 18 -> 17)
     jump_deg: float = 20.0             # a re-initialisation right after a tracked frame that moves the shaft by more
     jump_joint_deg: float = 30.0       # than this, a joint (dVRK values) by more than this or the tip by more than
     jump_mm: float = 10.0              # this, and fits worse than a suspect frame, is "lost" (the next frame starts
@@ -477,6 +483,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     colour_checks = int(stage.pop("n_twin_colour", 0))
     confirms = {"run": int(stage.pop("n_confirm", 0)), "kept": int(stage.pop("n_confirm_kept", 0))}
     predictions = {"run": int(stage.pop("n_prediction_fits", 0)), "kept": int(stage.pop("n_prediction_kept", 0))}
+    deep = {"run": int(stage.pop("n_deep_fits", 0)), "kept": int(stage.pop("n_deep_kept", 0))}
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
@@ -485,6 +492,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             "twin_colour_checks": colour_checks,   # roll-twin windows decided with the frames' colour
             "confirmations": confirms,     # costly re-initialisations searched again, and the searches kept
             "prediction_fits": predictions,   # "exact" mode: suspect fits fitted again from the plain prediction, and kept
+            "deep_fits": deep,             # suspect fits refined further before a coarse search, and those kept
             "lost_unsearched": unsearched,  # frames reported lost without a search (TrackConfig.lost_backoff_after)
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
@@ -721,6 +729,15 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     return (*tracked, False, search_out)
                 if confirming:
                     stage["n_confirm"] = stage.get("n_confirm", 0) + 1
+                elif cfg.deep_iters > 0 and cfg.method == "lm" and mode == "exact":
+                    # the per-frame LM's few iterations may have stopped short of the track's own minimum
+                    td = time.perf_counter()
+                    d = _deep_fit(fine, model, views, tracked[1], tracked[2], cfg)
+                    add("optimise", td)
+                    stage["n_deep_fits"] = stage.get("n_deep_fits", 0) + 1
+                    if d is not None and d[2] <= suspect and d[2] < tracked[3] and d[3] >= cfg.min_iou:
+                        stage["n_deep_kept"] = stage.get("n_deep_kept", 0) + 1
+                        return ("tracked", *d, False, None)     # (the search state no longer matches)
         except (RefineError, ValueError):
             pass
         if tracked is None and glitch_ok and cfg.method == "lm":
@@ -862,6 +879,17 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
         return None
     return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
             float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
+
+
+def _deep_fit(fine, model, views, T, q, cfg: TrackConfig):
+    """A suspect fit of the "exact" mode refined further from where it ended: ``cfg.exact_lm`` through
+    the fine renderer on both crops, ``cfg.deep_iters`` iterations to ``cfg.deep_tol`` ->
+    (T, q, cost, iou, its) or None."""
+    try:
+        return _finish(fine, model, views, T, q, 0,
+                       replace(cfg, exact_lm=replace(cfg.exact_lm, max_iters=cfg.deep_iters, tol=cfg.deep_tol)), "exact")
+    except (RefineError, ValueError):
+        return None
 
 
 def _twin_tracks_well(cost: float, main: float, usual: float | None, n: int, cfg: TrackConfig) -> bool:
