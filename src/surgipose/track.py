@@ -731,10 +731,12 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     stage["n_confirm"] = stage.get("n_confirm", 0) + 1
                 elif cfg.deep_iters > 0 and cfg.method == "lm" and mode == "exact":
                     # the per-frame LM's few iterations may have stopped short of the track's own minimum
-                    td = time.perf_counter()
-                    d = _deep_fit(fine, model, views, tracked[1], tracked[2], cfg)
-                    add("optimise", td)
+                    # (the mesh on both crops, deep_iters iterations; a refinement error falls through to the search)
                     stage["n_deep_fits"] = stage.get("n_deep_fits", 0) + 1
+                    td = time.perf_counter()
+                    d = _finish(fine, model, views, tracked[1], tracked[2], 0, replace(
+                        cfg, exact_lm=replace(cfg.exact_lm, max_iters=cfg.deep_iters, tol=cfg.deep_tol)), mode)
+                    add("optimise", td)
                     if d is not None and d[2] <= suspect and d[2] < tracked[3] and d[3] >= cfg.min_iou:
                         stage["n_deep_kept"] = stage.get("n_deep_kept", 0) + 1
                         return ("tracked", *d, False, None)     # (the search state no longer matches)
@@ -879,17 +881,6 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
         return None
     return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
             float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
-
-
-def _deep_fit(fine, model, views, T, q, cfg: TrackConfig):
-    """A suspect fit of the "exact" mode refined further from where it ended: ``cfg.exact_lm`` through
-    the fine renderer on both crops, ``cfg.deep_iters`` iterations to ``cfg.deep_tol`` ->
-    (T, q, cost, iou, its) or None."""
-    try:
-        return _finish(fine, model, views, T, q, 0,
-                       replace(cfg, exact_lm=replace(cfg.exact_lm, max_iters=cfg.deep_iters, tol=cfg.deep_tol)), "exact")
-    except (RefineError, ValueError):
-        return None
 
 
 def _twin_tracks_well(cost: float, main: float, usual: float | None, n: int, cfg: TrackConfig) -> bool:
