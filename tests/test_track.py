@@ -235,6 +235,78 @@ def test_joint_recheck_gap_doubles_until_a_search_wins(tmp_path, builtin_tool, v
     assert summ["joint_checks"] == {"run": len(expected), "kept": int(win_at is not None)}
 
 
+@pytest.mark.parametrize("jaw_step,ratio,gain,blob,kept", [
+    (0.7, 0.85, 0.8, 0, False), (0.7, 0.5, 0.8, 0, True), (0.2, 0.85, 0.8, 0, True), (0.7, 0.85, 0.0, 0, True),
+    (0.7, 0.85, 0.8, 4, True), (0.7, 0.5, 0.8, 7, False)])
+def test_a_noisy_videos_scheduled_search_keeps_a_jump_on_strong_evidence_only(
+        tmp_path, builtin_tool, video, monkeypatch, jaw_step, ratio, gain, blob, kept):
+    """On a noisy video (the cones cost 7e-4 here, above clean_cost) the scheduled wrist / jaw search's
+    answer that jumps from the track (jaw_1 +40 deg: the dVRK jaw by 40, more than ``jump_joint_deg``) is
+    kept only where it costs under ``noisy_jump_gain`` (0.8) x the track's fit of that frame and the frame
+    is not suspect (a 7-px blob at the tip: 4.4x the recent cost); a smaller step needs the usual 0.9 x, and
+    so does a jump where a cost rise ran the search (a 4-px blob, 1.6x: the answer is the next frame's
+    second start, as in the test below)."""
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, checks, alts, won, own = [], [], {}, {}, {}
+
+    def mask(i):
+        now.append(i)
+        m = ms[i]
+        if not (blob and i == 20):
+            return m
+        ys, xs = np.nonzero(m)
+        k = int(np.argmax(xs))
+        yy, xx = np.mgrid[: m.shape[0], : m.shape[1]]
+        return m | ((yy - ys[k]) ** 2 + (xx - xs[k]) ** 2 <= blob ** 2)
+
+    def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
+        checks.append(now[-1])
+        if now[-1] != 20 or "cost" not in own:
+            return None
+        won["state"] = (T, q + np.array([0.0, jaw_step, 0.0]))
+        return (*won["state"], ratio * own["cost"], 1.0)     # ratio x the track's own fit of frame 20
+
+    one = trk._one
+
+    def spy(*a, **k):
+        if k.get("alt") is not None:
+            alts[now[-1]] = k["alt"]
+        return one(*a, **k)
+
+    monkeypatch.setattr(trk, "joint_recheck", recheck)
+    monkeypatch.setattr(trk, "jaw_scan", lambda *a: None)
+    monkeypatch.setattr(trk, "_one", spy)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0 if blob == 4 else 10,
+                          joint_rise_noisy=1.5 if blob == 4 else 0.0, noisy_jump_gain=gain,
+                          read_ahead=0)      # the mask callback marks the frame being fitted
+    run = lambda out: trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 22), mask, out, cfg,
+                                       initial=(gt.T_camera_shaft[0], gt.q[0]))
+    run(tmp_path / "own.csv")            # the track's own fit of frame 20 (no answer yet)
+    own["cost"] = float(read_csv(tmp_path / "own.csv").extras["loss"][20])
+    checks.clear()
+    alts.clear()
+    summ = run(tmp_path / "k.csv")
+    assert checks == ([20] if blob == 4 else [0, 20]) and summ["joint_checks"]["kept"] == int(kept)
+    est = read_csv(tmp_path / "k.csv")
+    if not kept:                         # neither that frame's fit nor the next frame's start
+        assert np.abs(est.q[20] - won["state"][1]).max() > 0.3
+        assert all(np.abs(a[1] - won["state"][1]).max() > 0.3 for a in alts.values())
+    elif blob == 4:                      # the rise's search: the next frame's second start
+        np.testing.assert_array_equal(alts[21][1], won["state"][1])
+    else:                                # the scheduled search's answer replaces the frame's fit
+        assert est.extras["loss"][20] == pytest.approx(ratio * own["cost"])
+        np.testing.assert_allclose(est.q[20], won["state"][1], atol=1e-6)
+
+
 @pytest.mark.parametrize("rise,clean,expected", [(3.0, 1e-2, [20]), (0.0, 1e-2, []), (3.0, 1e-4, [])])
 def test_a_cost_rise_on_a_clean_video_searches_the_jaws(tmp_path, builtin_tool, video, monkeypatch, rise, clean,
                                                          expected):

@@ -128,6 +128,11 @@ class TrackConfig:
                                        # searches after the first frame of the 1200-frame dvrk_model seed-5 video found
                                        # the track's own state better converged (0: off; the "hybrid" mode measured no
                                        # gain: built-in bench seeds 1-4, re-initialisations 18 -> 17)
+    noisy_jump_gain: float = 0.8       # on a noisy video the scheduled wrist / jaw search's answer (the track's cost did not
+                                       # rise) that jumps from the track (jump_* below) is kept only where it costs under this
+                                       # x the track's, and not on a suspect frame: a hidden jaw's swing fits one mask's
+                                       # noise (built-in tissue lift seed 3: 0.89 x, a jaw 69 deg off kept for 30 frames), a
+                                       # drifted track's way back fits far better (0.60 x; 0: no such rule)
     jump_deg: float = 20.0             # a re-initialisation right after a tracked frame that moves the shaft by more
     jump_joint_deg: float = 30.0       # than this, a joint (dVRK values) by more than this or the tip by more than
     jump_mm: float = 10.0              # this, and fits worse than a suspect frame, is "lost" (the next frame starts
@@ -349,7 +354,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                          good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None),
                     alt_gain=cfg.joint_gain if answer is not None else 1.0,
                     views=fv, rise_cost=rise, jaws=(clean or noisy_rise) and cfg.jaw_scan, predict_q=clean,
-                    defer=defer, rise_cap=suspect if noisy_rise else None,
+                    defer=defer, rise_cap=suspect if noisy_rise else None, noisy=med is not None and not clean,
                     confirm=consecutive and idx in confirm_at)
                 deferred = (idx, defer["state"]) if defer and "state" in defer else None
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
@@ -580,7 +585,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
          suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None, rise_cost: float | None = None,
          jaws: bool = False, predict_q: bool = False, defer: dict | None = None, rise_cap: float | None = None,
-         alt_gain: float = 1.0, confirm: bool = False):
+         alt_gain: float = 1.0, confirm: bool = False, noisy: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -605,7 +610,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     start, ``alt``) instead of replacing this frame's fit.
     ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``).
     ``confirm``: a tracked fit costing more than ``cfg.max_cost`` runs the coarse search (a costly
-    re-initialisation confirmed, ``cfg.confirm_after``); its answer is kept where it fits better."""
+    re-initialisation confirmed, ``cfg.confirm_after``); its answer is kept where it fits better.
+    ``noisy``: the video's masks are noisy (``cfg.noisy_jump_gain`` applies to the wrist / jaw search)."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -708,7 +714,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                             b = b2
                     add("joint_check", tj)
                     stage["n_joint_checks"] = stage.get("n_joint_checks", 0) + 1
-                    if b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou:
+                    if (b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou
+                            and not (noisy and not rise and _weak_jump(model, tracked, b, cfg, usual_cost))):
                         stage["n_joint_kept"] = stage.get("n_joint_kept", 0) + 1
                         if defer is not None and not joint_check:
                             defer["state"] = (b[0], b[1])    # the next frame tells (one noisy frame cannot)
@@ -853,6 +860,15 @@ def _jumps(model, a, b, cfg: TrackConfig) -> bool:
     dj = np.abs(np.asarray(q_model_to_dvrk(qb)) - np.asarray(q_model_to_dvrk(qa)))
     return bool(np.degrees(rotation_angle(Ta[:3, :3], Tb[:3, :3])) > cfg.jump_deg or move > 1e-3 * cfg.jump_mm
                 or np.degrees(dj).max() > cfg.jump_joint_deg)
+
+
+def _weak_jump(model, tracked, answer, cfg: TrackConfig, usual_cost: float | None) -> bool:
+    """Whether a search's ``answer`` (T, q, cost, ...) jumps from the ``tracked`` fit ("tracked", T, q, cost, ...)
+    on too little evidence (``cfg.noisy_jump_gain``): it costs at least that x the track's, or the track's
+    frame is suspect (its mask is more likely bad than the track wrong)."""
+    if not cfg.noisy_jump_gain > 0 or not _jumps(model, tracked[1:3], answer[:2], cfg):
+        return False
+    return answer[2] >= cfg.noisy_jump_gain * tracked[3] or tracked[3] > _suspect(cfg, usual_cost)
 
 
 def _held(cfg: TrackConfig, cost: float) -> TrackConfig:
