@@ -44,6 +44,14 @@ def _recording(ms, now):
     return mask
 
 
+def _tip_blob(m, radius):
+    """A mask with a disc of ``radius`` px added at its rightmost pixel (the tool tip in these videos)."""
+    ys, xs = np.nonzero(m)
+    k = int(np.argmax(xs))
+    yy, xx = np.mgrid[: m.shape[0], : m.shape[1]]
+    return m | ((yy - ys[k]) ** 2 + (xx - xs[k]) ** 2 <= radius ** 2)
+
+
 def _assert_information_matches(info, renderer, cam, est, masks, cfg=None):
     """The information the tracker made as it wrote each row equals what tracked_information computes
     from the written table (every valid row; its state read back from the CSV)."""
@@ -260,12 +268,7 @@ def test_a_noisy_videos_scheduled_search_keeps_a_jump_on_strong_evidence_only(
     def mask(i):
         now.append(i)
         m = ms[i]
-        if not (blob and i == 20):
-            return m
-        ys, xs = np.nonzero(m)
-        k = int(np.argmax(xs))
-        yy, xx = np.mgrid[: m.shape[0], : m.shape[1]]
-        return m | ((yy - ys[k]) ** 2 + (xx - xs[k]) ** 2 <= blob ** 2)
+        return _tip_blob(m, blob) if blob and i == 20 else m
 
     def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
         checks.append(now[-1])
@@ -378,12 +381,7 @@ def test_a_smaller_cost_rise_on_a_noisy_video_searches_and_the_next_frame_decide
     def mask(i):
         now.append(i)
         m = ms[i]
-        if i != 20:
-            return m
-        ys, xs = np.nonzero(m)
-        k = int(np.argmax(xs))
-        yy, xx = np.mgrid[: m.shape[0], : m.shape[1]]
-        return m | ((yy - ys[k]) ** 2 + (xx - xs[k]) ** 2 <= radius ** 2)
+        return _tip_blob(m, radius) if i == 20 else m
 
     won = {}
 

@@ -695,6 +695,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             add("optimise", to)
             if est is not None and est[3] >= cfg.min_iou:
                 tracked = ("tracked", *est)
+                suspect = _suspect(cfg, usual_cost)
                 rise = (rise_cost is not None and tracked[3] > rise_cost
                         and not (rise_cap is not None and tracked[3] > rise_cap))
                 if (joint_check or rise) and cfg.method == "lm":
@@ -715,7 +716,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     add("joint_check", tj)
                     stage["n_joint_checks"] = stage.get("n_joint_checks", 0) + 1
                     if (b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou
-                            and not (noisy and not rise and _weak_jump(model, tracked, b, cfg, usual_cost))):
+                            and not (noisy and not rise and _weak_jump(model, tracked, b, cfg, suspect))):
                         stage["n_joint_kept"] = stage.get("n_joint_kept", 0) + 1
                         if defer is not None and not joint_check:
                             defer["state"] = (b[0], b[1])    # the next frame tells (one noisy frame cannot)
@@ -726,7 +727,6 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 # frames; a far worse one (lost_factor x that threshold) always is
                 # (suspect: above suspect_factor x what this video's frames cost, or max_cost before
                 # there are any: noisy masks cost more, and a re-initialisation there is a coin toss)
-                suspect = _suspect(cfg, usual_cost)
                 far = tracked[3] > cfg.lost_factor * suspect
                 stays = (cfg.method != "lm" or tracked[3] <= suspect or glitch_ok
                          or ((suspect_ok or not allow_recheck) and not far))
@@ -862,13 +862,13 @@ def _jumps(model, a, b, cfg: TrackConfig) -> bool:
                 or np.degrees(dj).max() > cfg.jump_joint_deg)
 
 
-def _weak_jump(model, tracked, answer, cfg: TrackConfig, usual_cost: float | None) -> bool:
+def _weak_jump(model, tracked, answer, cfg: TrackConfig, suspect: float) -> bool:
     """Whether a search's ``answer`` (T, q, cost, ...) jumps from the ``tracked`` fit ("tracked", T, q, cost, ...)
     on too little evidence (``cfg.noisy_jump_gain``): it costs at least that x the track's, or the track's
-    frame is suspect (its mask is more likely bad than the track wrong)."""
+    fit costs more than ``suspect`` (:func:`_suspect`: its mask is more likely bad than the track wrong)."""
     if not cfg.noisy_jump_gain > 0 or not _jumps(model, tracked[1:3], answer[:2], cfg):
         return False
-    return answer[2] >= cfg.noisy_jump_gain * tracked[3] or tracked[3] > _suspect(cfg, usual_cost)
+    return answer[2] >= cfg.noisy_jump_gain * tracked[3] or tracked[3] > suspect
 
 
 def _held(cfg: TrackConfig, cost: float) -> TrackConfig:
