@@ -85,6 +85,8 @@ def main():
     ap.add_argument("--out", default="/tmp/surgipose_ucsd")
     ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
                     help="final refinement and silhouette through the exact meshes (default) or the round cones")
+    ap.add_argument("--offset-prior", type=float, default=None,
+                    help="the final refinement's mask-offset nuisance (LMConfig.offset_prior; default: off)")
     a = ap.parse_args()
     if not ROOT.is_dir():
         raise SystemExit(f"{ROOT}: not available")
@@ -114,7 +116,7 @@ def main():
         t0 = time.perf_counter()
         c = coarse_estimate(renderer, model, cam, mask, rgb, CoarseConfig(), fine=fine)
         Ks, obs, _ = make_views(cam, mask, rgb, 128, 96)
-        res = refine_lm(final, model, Ks, obs, torch.tensor(c.T_camera_shaft), torch.tensor(c.q), LMConfig(max_iters=10))
+        res = refine_lm(final, model, Ks, obs, torch.tensor(c.T_camera_shaft), torch.tensor(c.q), LMConfig(max_iters=10, offset_prior=a.offset_prior))
         dt = time.perf_counter() - t0
         T = res.T_camera_shaft[0].numpy()
         q = res.q[0].numpy()
@@ -129,7 +131,7 @@ def main():
         err_twin = np.degrees(q_model_to_dvrk(roll_twin(T, q)[1]) - enc)
         twin = float(np.abs(err_twin[:2]).sum()) < float(np.abs(err[:2]).sum())    # nearer in pitch + yaw
         # the colour cue the tracker weighs against the silhouette (the twin refined as the estimate was)
-        rt = refine_lm(final, model, Ks, obs, *map(torch.tensor, roll_twin(T, q)), LMConfig(max_iters=10))
+        rt = refine_lm(final, model, Ks, obs, *map(torch.tensor, roll_twin(T, q)), LMConfig(max_iters=10, offset_prior=a.offset_prior))
         ce = [twin_colour_error(colour_ren, model, cam, mask, rgb, S, qq)
               for S, qq in ((T, q), (rt.T_camera_shaft[0].numpy(), rt.q[0].numpy()))]
         lr = math.log(ce[1] / ce[0]) if min(ce) > 0 and np.isfinite(ce).all() else float("nan")

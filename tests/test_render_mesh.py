@@ -333,6 +333,47 @@ def test_refine_lm_with_the_mesh_recovers_pose(tool, mesh):
     assert math.degrees(math.acos(np.clip(Te[:3, 2] @ T[:3, 2], -1, 1))) < 0.5
 
 
+@pytest.mark.parametrize("kind", ["mesh", "cones"])
+def test_offset_nuisance_keeps_a_dilated_or_eroded_mask_from_moving_the_tool(tool, mesh, kind):
+    """A mask grown or shrunk by one pixel all round (a segmenter's boundary bias) is fitted, without the
+    offset nuisance, by moving the tool in depth and bending its joints; with it (LMConfig.offset_prior)
+    the fit from the truth stays near the truth, through the exact mesh and through the round cones.
+    The profiled cost is the same with and without the normal equations (the fit's step test compares
+    them), and the reported loss stays the plain cost."""
+    import cv2
+
+    from surgipose.joints import q_model_to_dvrk
+    from surgipose.objective import Observation
+    from surgipose.refine import LMConfig, refine_lm
+
+    ren = mesh if kind == "mesh" else PrimitiveRenderer(tool, get_primitives(tool))
+    one = np.ones((96, 96))
+    err = {}
+    for seed in range(5):
+        T, q, K = random_views(tool, 1, 96, seed=seed)[0]
+        m = mesh_mask(tool, T, q, K, 96, 96, max_faces=None).astype(np.uint8)
+        for op in (cv2.dilate, cv2.erode):
+            t = op(m, np.ones((3, 3), np.uint8)).astype(float)
+            terms = {}
+            a = ren.gauss_newton(T, q, K, t, None, one, 0.1, 0.0, True, 0.35, terms=terms, offset_prior=0.0)
+            b = ren.gauss_newton(T, q, K, t, None, one, 0.1, 0.0, False, 0.35, offset_prior=0.0)
+            c = ren.gauss_newton(T, q, K, t, None, one, 0.1, 0.0, True, 0.35)
+            assert a[2] == pytest.approx(b[2], rel=1e-12) and a[2] == pytest.approx(c[2] + terms["offset"], rel=1e-12)
+            assert -0.6 * c[2] < terms["offset"] < -0.1 * c[2]
+            for prior in (None, 0.0):
+                cfg = LMConfig(max_iters=10, tol=1e-6, offset_prior=prior)
+                r = refine_lm(ren, tool, torch.tensor(K), Observation(torch.tensor(t), None, torch.ones(96, 96)),
+                              torch.tensor(T), torch.tensor(q), cfg)
+                Te, qe = r.T_camera_shaft[0].numpy(), r.q[0].numpy()
+                plain = ren.gauss_newton(Te, qe, K, t, None, one, 1 / 96, 0.0, False, 0.35)[2]
+                assert float(r.loss[0]) == pytest.approx(plain, rel=1e-6)
+                dq = np.degrees(np.abs(q_model_to_dvrk(qe) - q_model_to_dvrk(q)))
+                err.setdefault(prior, []).append((abs(Te[2, 3] - T[2, 3]) * 1e3, dq.max()))
+    off, on = np.mean(err[None], 0), np.mean(err[0.0], 0)
+    assert off[0] > 3.0 and on[0] < 0.3 * off[0]          # mean |depth error| mm
+    assert on[1] < 0.75 * off[1]                           # mean largest joint error deg
+
+
 def test_behind_the_camera_and_off_crop_render_nothing(tool, mesh):
     T, q, K = random_views(tool, 1, 48, seed=1)[0]
     Tb = T.copy()

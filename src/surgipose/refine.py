@@ -252,6 +252,11 @@ class LMConfig:
     w_rgb: float = 0.0
     w_parts: float = 0.5
     w_contour: float = 0.0            # outline-to-mask distance term (renderers with ``supports_contour``)
+    # a mask dilated or eroded as a whole (a segmenter's boundary bias, a noisy mask's 1 px) fitted by
+    # moving the tool: opening a hidden jaw, moving in depth.  offset_prior (None: off) >= 0 makes the
+    # outline's uniform shift a nuisance the fit solves for and discards, with a prior of offset_prior x
+    # its own information (renderers with ``supports_offset``; the reported loss stays the plain cost)
+    offset_prior: float | None = None
     # sharp edges for the final fit: the soft silhouette's area grows with edge curvature x sigma^2
     # (a rounded end gains pi^2 sigma^2 / 6 px per px of radius), which the fit pays back by moving
     # the tool away -- a depth bias of ~0.9 mm at sigma 0.7 px vs ~0.2 mm at 0.35 px on 128^2 crops
@@ -351,6 +356,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 and (cfg.w_rgb == 0 or getattr(renderer, "gauss_newton_colour", True)))
 
     contour = cfg.w_contour > 0 and getattr(renderer, "supports_contour", False)
+    offset = cfg.offset_prior is not None and getattr(renderer, "supports_offset", False)
     if analytic:
         # normal equations straight from the kernel (exact derivatives, no J in memory); the state is
         # numpy float64 throughout (no per-iteration tensor conversions)
@@ -364,11 +370,15 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
         def lm_eval(T, q, want_j):
             JtJ, g, cost, img, alphas = np.zeros((9, 9)), np.zeros(9), 0.0, 0.0, []
             for k, m, tgt, v, ws, wr in prep:
-                extra = {"w_contour": cfg.w_contour, "terms": {}} if contour else {}
+                extra = {"terms": {}} if contour or offset else {}
+                if contour:
+                    extra["w_contour"] = cfg.w_contour
+                if offset:
+                    extra["offset_prior"] = cfg.offset_prior
                 a, b, c, al = renderer.gauss_newton(T, q, k, m, tgt, v, ws, wr, want_j, cfg.render.sigma_px,
                                                     cfg.render.depth_tau, **extra)
                 JtJ, g, cost = JtJ + a, g + b, cost + c
-                img += c - extra["terms"].get("contour", 0.0) if contour else c
+                img += c - sum(extra["terms"].values()) if extra else c
                 alphas.append(torch.from_numpy(al))
             return (JtJ, g) if want_j else None, cost, (alphas, img)
 

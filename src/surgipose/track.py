@@ -30,6 +30,9 @@ from .table import STATUSES, KinematicsTable, TableWriter, read_csv, truncate_in
 from .videoread import image_of
 
 
+OFFSET_PRIOR = 0.1     # the per-frame LMs' mask-offset prior (see TrackConfig.lm)
+
+
 @dataclass
 class TrackConfig:
     report_sd: bool = True             # each row's standard deviations (smooth.information_sd: wrist pitch, yaw, jaw
@@ -145,8 +148,11 @@ class TrackConfig:
     fill_holes: float = 0.01           # enclosed mask holes up to this fraction of its area are filled (0: off)
     use_rgb: bool = True
     method: str = "lm"                 # per-frame refinement: "lm" (Levenberg-Marquardt) or "adam"
-    lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01, tol=1e-2))   # joints held where unseen;
-                                       # a step that gains under 1 % ends the LM
+    lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01, tol=1e-2, offset_prior=OFFSET_PRIOR))
+                                       # joints held where unseen; a step that gains under 1 % ends the LM; every
+                                       # per-frame LM treats the mask's uniform dilation / erosion as a nuisance
+                                       # (LMConfig.offset_prior; None: off): a 1-px boundary bias otherwise moves
+                                       # the tool in depth and opens or closes a hidden jaw
     # with an exact (fine) renderer, how each frame is refined ("auto": "hybrid" when the search model
     # matches the exact one to ``agreement_min`` silhouette IoU, as the built-in tool's cones do, else "exact"):
     #   hybrid: ``lm`` through the search renderer (its soft edges: a wide basin), then ``fine_lm``
@@ -161,8 +167,9 @@ class TrackConfig:
     exact_prediction: str = "suspect"  # "exact" mode: when the plain prediction is also a start ("always": scored
                                        # beside the search's start by the mesh, the cheaper wins; "suspect": fitted
                                        # only where the fit from the search's start ends suspect, the lower cost wins)
-    fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=1, w_prior_q=0.01))
-    exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01, tol=1e-2))
+    fine_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=1, w_prior_q=0.01, offset_prior=OFFSET_PRIOR))
+    exact_lm: LMConfig = field(default_factory=lambda: LMConfig(max_iters=3, w_prior_q=0.01, tol=1e-2,
+                                                                 offset_prior=OFFSET_PRIOR))
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
     coarse: CoarseConfig = field(default_factory=CoarseConfig)

@@ -351,11 +351,11 @@ def _project(X, K, k, S, uvz, xyz):
 
 @nb.njit(cache=True, parallel=True)
 def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edges, vis, buf, H, W, S, fx, fy, tw,
-                 pix, Js, geo):
+                 pix, Js, geo, want_js=True):
     """Outline samples (module docstring) of the edges of the visible chunks ``vis``: for each, its
     pixel index y*W+x and Js (9,), the derivative of that pixel's
     coverage w.r.t. the increment x, from the per-link twists ``tw`` (L, 9, 6): dX/dx_c = omega_c x X
-    + v_c, and geo (5,): its point u, v, outward normal and length ds.
+    + v_c (``want_js`` False: Js is left unwritten), and geo (5,): its point u, v, outward normal and length ds.
     A manifold edge is a candidate where its two triangles (``edge_face``) fold to one side of it: from
     their projected-area signs ``fs`` (:func:`face_signs`) and ``edge_fold`` (:func:`edge_folds`: the
     product of the directions in which they run it; 0: not manifold), before any of its vertices is read.
@@ -368,7 +368,8 @@ def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edge
     counts = np.zeros(NBLOCK, np.int64)
     for b in nb.prange(NBLOCK):
         counts[b] = _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edges, vis, b * step,
-                                min(n_edges, (b + 1) * step), buf, H, W, S, fx, fy, tw, pix, Js, geo, b * cap, cap)
+                                min(n_edges, (b + 1) * step), buf, H, W, S, fx, fy, tw, pix, Js, geo, b * cap, cap,
+                                9 if want_js else 0)
     n = 0
     for b in range(NBLOCK):
         if counts[b] >= cap:
@@ -376,7 +377,8 @@ def edge_samples(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edge
         if b > 0:
             for k in range(counts[b]):
                 pix[n + k] = pix[b * cap + k]
-                Js[n + k] = Js[b * cap + k]
+                if want_js:
+                    Js[n + k] = Js[b * cap + k]
                 geo[n + k] = geo[b * cap + k]
         n += counts[b]
     return n
@@ -391,9 +393,9 @@ def edge_folds(opp, edge_face_sign):
 
 @nb.njit(cache=True)
 def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edges, vis, lo_e, hi_e, buf, H, W, S,
-                fx, fy, tw, pix, Js, geo, base, cap):
-    """Outline samples of the edges lo_e..hi_e-1 of the visible chunks, written from index ``base``;
-    returns their number (``cap`` when they did not fit)."""
+                fx, fy, tw, pix, Js, geo, base, cap, nj):
+    """Outline samples of the edges lo_e..hi_e-1 of the visible chunks, written from index ``base``
+    (the first ``nj`` columns of Js); returns their number (``cap`` when they did not fit)."""
     n = 0
     eps = 1.0 / S
     for ch in range(len(vis)):
@@ -471,7 +473,7 @@ def _edge_range(uvz, X, vlink, edges, opp, fs, edge_face, edge_fold, chunk_edges
                 o = base + n
                 pix[o] = py * W + px
                 geo[o, 0], geo[o, 1], geo[o, 2], geo[o, 3], geo[o, 4] = u, v, ox, oy, ds
-                for c in range(9):
+                for c in range(nj):
                     o0, o1, o2 = tw[l, c, 0], tw[l, c, 1], tw[l, c, 2]
                     d0 = o1 * P2 - o2 * P1 + tw[l, c, 3]
                     d1 = o2 * P0 - o0 * P2 + tw[l, c, 4]
@@ -524,22 +526,28 @@ def contour_term(n, pix, Js, geo, D, valid, w, want_j, JtJ, Jtr):
 
 
 @nb.njit(cache=True)
-def gauss_newton(n, pix, Js, cov, mask, valid, w, want_j, Jpix, seen, JtJ, Jtr):
+def gauss_newton(n, pix, Js, geo, cov, mask, valid, w, want_j, Jpix, seen, JtJ, Jtr, ext):
     """Per-pixel coverage Jacobians from the samples, then the normal equations of
-    r = w * valid * (cov - mask).  Returns the cost sum r^2.  ``Jpix`` (H*W, 9) and ``seen`` (H*W,)
-    are scratch: zero on entry, and left zero (only the sampled pixels are touched and reset)."""
+    r = w * valid * (cov - mask).  Returns the cost sum r^2.  ``Jpix`` (H*W, 10) and ``seen`` (H*W,)
+    are scratch: zero on entry, and left zero (only the sampled pixels are touched and reset).
+    ``ext`` (11,) (empty: skipped; filled also without ``want_j``) gets the statistics of one more column,
+    a uniform outward shift of the whole outline by d px (dcov/dd = each sample's length ``geo[:, 4]``):
+    [J^T J_d (9), J_d^T J_d, J_d^T r]."""
     H, W = cov.shape
     cost = 0.0
     for y in range(H):
         for x in range(W):
             r = w * valid[y, x] * (cov[y, x] - mask[y, x])
             cost += r * r
-    if not want_j:
+    nc = 10 if len(ext) else 9
+    if not want_j and nc == 9:
         return cost
     for k in range(n):
         p = pix[k]
-        for c in range(9):
-            Jpix[p, c] += Js[k, c]
+        if want_j:
+            for c in range(9):
+                Jpix[p, c] += Js[k, c]
+        Jpix[p, 9] += geo[k, 4]
     for k in range(n):
         p = pix[k]
         if seen[p]:
@@ -548,14 +556,21 @@ def gauss_newton(n, pix, Js, cov, mask, valid, w, want_j, Jpix, seen, JtJ, Jtr):
         y, x = p // W, p % W
         ww = (w * valid[y, x]) ** 2
         r = cov[y, x] - mask[y, x]
-        for c in range(9):
-            Jtr[c] += ww * r * Jpix[p, c]
-            for d in range(9):
-                JtJ[c, d] += ww * Jpix[p, c] * Jpix[p, d]
+        if want_j:
+            for c in range(9):
+                Jtr[c] += ww * r * Jpix[p, c]
+                for d in range(9):
+                    JtJ[c, d] += ww * Jpix[p, c] * Jpix[p, d]
+        if nc == 10:
+            jd = Jpix[p, 9]
+            for c in range(9):
+                ext[c] += ww * Jpix[p, c] * jd
+            ext[9] += ww * jd * jd
+            ext[10] += ww * r * jd
     for k in range(n):
         p = pix[k]
         seen[p] = 0
-        for c in range(9):
+        for c in range(10):
             Jpix[p, c] = 0.0
     return cost
 

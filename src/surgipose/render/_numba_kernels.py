@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..tool.model import ToolModel
+from .base import eliminate_offset
 
 AMBIENT = 0.35
 N_PARTS = 4
@@ -511,15 +512,19 @@ def _geom_grad(g_t, g_dist2, g_r, st, i, A, Bv, RA, RB, bi, dx, dy, dz):
 
 @nb.njit(cache=True, parallel=True, fastmath=False)
 def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, tgt, valid, w_sil, w_rgb,
-                  want_j, alpha_o, JtJ_o, Jtr_o, cost_o):
+                  want_j, alpha_o, JtJ_o, Jtr_o, cost_o, ext_o):
     """Gauss-Newton normal equations of the pixel residuals in one pass, without materialising J.
 
     Residuals per pixel: w_sil * valid * (alpha - mask) and, when w_rgb > 0, w_rgb * valid *
     (rgb_c - tgt_c).  M (B, P, 6, 9): d(A_i, B_i)/d state of each primitive.  Per (batch, row):
     JtJ_o (9 x 9), Jtr_o (9) and cost_o (sum of squared residuals); alpha_o (B, H, W) the silhouette.
-    With want_j False only the cost and alpha are computed (the LM trial step)."""
+    With want_j False only the cost and alpha are computed (the LM trial step).  ``ext_o`` (B, H, 11)
+    (silhouette alone; last axis empty: skipped; filled also without want_j): the statistics of one
+    more column, every primitive's edge moved outward by d px (d e_i / d d = 1):
+    [J^T J_d (9), J_d^T J_d, J_d^T r] of the silhouette residuals."""
     nB, P = A.shape[0], A.shape[1]
     use_rgb = w_rgb > 0.0
+    use_off = ext_o.shape[2] > 0 and not use_rgb
     for job in nb.prange(nB * H):
         bi = job // H
         y = job % H
@@ -531,6 +536,7 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
         coef = np.zeros((4, 3))
         jtj = np.zeros((9, 9))
         jtr = np.zeros(9)
+        ext = np.zeros(11)
         cost = 0.0
         C = _cone_consts(A, Bv, RA, RB, bi)
         xmin, xmax = _row_spans(fp, bi, y, W, lo, hi)
@@ -568,12 +574,13 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
                 res[3] = w_rgb * v * (alpha * Q2 - tgt[y, x, 2])
             for o in range(nres):
                 cost += res[o] * res[o]
-            if not want_j or na == 0:
+            if (not want_j and not use_off) or na == 0:
                 continue
             for o in range(nres):
                 for c in range(9):
                     Jr[o, c] = 0.0
             nj = 0                                      # primitives that add to this pixel's derivative
+            jd = 0.0                                    # d res[0] / d outward offset
             for k in range(na):
                 i = act[k]
                 pe = 1.0
@@ -599,6 +606,9 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
                         coef[1 + c, 2] = w_rgb * v * alpha * (al[i] * E[i] / S) * color[i, c]
                 if not use_rgb and coef[0, 0] == 0.0:
                     continue                          # a saturated pixel: no derivative
+                jd += coef[0, 0]
+                if not want_j:
+                    continue
                 # d (e, z, shade) / d (A_i, B_i), contracted with M_i -> G (3 x 9); the silhouette
                 # alone needs only d e
                 for bas in range(3 if use_rgb else 1):
@@ -622,11 +632,21 @@ def _gauss_newton(A, Bv, RA, RB, Kinv, F, color, fp, H, W, sigma, tau, M, mask, 
                         Jr[0, c] += coef[0, 0] * G[0, c]
             if nj == 0:
                 continue
+            if use_off:
+                for c in range(9):
+                    ext[c] += Jr[0, c] * jd
+                ext[9] += jd * jd
+                ext[10] += jd * res[0]
+                if not want_j:
+                    continue
             for o in range(nres):
                 for c in range(9):
                     jtr[c] += Jr[o, c] * res[o]
                     for c2 in range(c, 9):
                         jtj[c, c2] += Jr[o, c] * Jr[o, c2]
+        if use_off:
+            for c in range(11):
+                ext_o[bi, y, c] = ext[c]
         for c in range(9):
             Jtr_o[bi, y, c] = jtr[c]
             for c2 in range(c, 9):
@@ -844,9 +864,11 @@ def _cone_ends(T_sl, li, a_l, b_l, R0, t0, tw, want_j, A, Bv, M):
 
 
 def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, tgt, valid, w_sil, w_rgb, want_j,
-                      sigma, tau):
+                      sigma, tau, offset_prior=None):
     """See :meth:`PrimitiveRenderer.gauss_newton`.  ``T0`` (B, 4, 4) and ``q0`` (B, 3): B states
-    against one observation in one parallel pass -> JtJ (B, 9, 9), Jtr (B, 9), cost (B,), alpha (B, H, W)."""
+    against one observation in one parallel pass -> JtJ (B, 9, 9), Jtr (B, 9), cost (B,), alpha (B, H, W),
+    and with ``offset_prior`` (silhouette alone) the cost the outline's uniform offset took off (B,)
+    (:func:`surgipose.render.base.eliminate_offset`), else None."""
     nB = len(T0)
     T_sl, screws = model.fk_links_jac(q0, links)
     P = len(li)
@@ -868,7 +890,13 @@ def gauss_newton_pass(model, links, li, a_l, b_l, RA, RB, col, T0, q0, K, mask, 
     cost = np.zeros((nB, H))
     if tgt is None:
         tgt, w_rgb = np.zeros((1, 1, 3)), 0.0
+    offset = offset_prior is not None and w_rgb == 0.0
+    ext = np.zeros((nB, H, 11) if offset else (1, 1, 0))
     _gauss_newton(A, Bv, RAb, RBb, np.ascontiguousarray(np.linalg.inv(Kn)), np.full(nB, 0.5 * (K[0, 0] + K[1, 1])), col,
                   fp, H, W, sigma, tau, M, np.ascontiguousarray(mask), np.ascontiguousarray(tgt),
-                  np.ascontiguousarray(valid), w_sil, w_rgb, want_j, alpha, JtJ, Jtr, cost)
-    return JtJ.sum(1), Jtr.sum(1), cost.sum(1), alpha
+                  np.ascontiguousarray(valid), w_sil, w_rgb, want_j, alpha, JtJ, Jtr, cost, ext)
+    JtJ, Jtr, cost = JtJ.sum(1), Jtr.sum(1), cost.sum(1)
+    if not offset:
+        return JtJ, Jtr, cost, alpha, None
+    off = np.array([eliminate_offset(JtJ[b], Jtr[b], e, offset_prior, want_j) for b, e in enumerate(ext.sum(1))])
+    return JtJ, Jtr, cost + off, alpha, off

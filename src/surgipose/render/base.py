@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+import numpy as np
 import torch
 
 from ..tool.model import PARTS
@@ -29,6 +30,22 @@ class RenderOutput:
     depth: torch.Tensor | None       # (B, H, W) metres along the camera z axis (0 where empty)
 
     parts = PARTS
+
+
+def eliminate_offset(JtJ, Jtr, ext, prior: float, want_j: bool) -> float:
+    """The outline's uniform outward offset d (px) as a nuisance of a Gauss-Newton pass: given the
+    statistics ``ext`` = [J^T J_d (9), J_d^T J_d, J_d^T r] of its column, solve it with the state
+    and eliminate it (Schur complement) under a prior of ``prior`` x its own information: JtJ and Jtr
+    (with ``want_j``) become those of the state alone, in place.  Returns what the best d takes off
+    the cost (<= 0, to first order)."""
+    c, e = float(ext[9]), float(ext[10])
+    if not c > 0:
+        return 0.0
+    b, D = ext[:9], c * (1.0 + prior)
+    if want_j:
+        JtJ -= np.outer(b, b) / D
+        Jtr -= b * (e / D)
+    return -e * e / D
 
 
 class Renderer(Protocol):

@@ -29,7 +29,7 @@ import torch
 from ..geometry import np_skew
 from ..tool.model import PARTS, ToolModel
 from . import _mesh_kernels as mk
-from .base import RenderOutput, RenderSettings
+from .base import RenderOutput, RenderSettings, eliminate_offset
 
 AMBIENT = 0.35
 
@@ -327,9 +327,9 @@ class MeshRenderer:
         mk.winding_fill(seg, chain_c, len(chain_e), H, W, S, *scratch, buf, cov)
         return buf, None, None, cov, fs
 
-    def _samples(self, uvz, X, tw, vis, buf, H, W, K, fs):
+    def _samples(self, uvz, X, tw, vis, buf, H, W, K, fs, want_js=True):
         """Outline samples (:func:`mk.edge_samples`) of the state drawn into ``buf`` (``fs``: its
-        triangles' area signs, from :meth:`_raster`)."""
+        triangles' area signs, from :meth:`_raster`; ``want_js`` False: their derivatives not written)."""
         cap = 64 * (H + W) * self.S
         ms = self.meshes
         while True:
@@ -337,7 +337,7 @@ class MeshRenderer:
             Js = np.empty((cap, 9))
             geo = np.empty((cap, 5))
             n = mk.edge_samples(uvz, X, ms.vlink, ms.edges, ms.opp, fs, ms.edge_face, self._edge_fold, ms.chunk_edges,
-                                vis, buf, H, W, self.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo)
+                                vis, buf, H, W, self.S, float(K[0, 0]), float(K[1, 1]), tw, pix, Js, geo, want_js)
             if n < cap:
                 return n, pix, Js, geo
             cap *= 4
@@ -367,15 +367,21 @@ class MeshRenderer:
                             depth if s.want_depth else None)
 
     supports_contour = True
+    supports_offset = True
 
     def gauss_newton(self, T0, q0, K, mask, tgt_rgb, valid, w_sil: float, w_rgb: float, want_j: bool = True,
                      sigma_px: float = 0.0, depth_tau: float = 0.0, w_contour: float = 0.0,
-                     terms: dict | None = None):
+                     terms: dict | None = None, offset_prior: float | None = None):
         """Normal equations of the silhouette residuals w_sil * valid * (alpha - mask) for ONE state
         w.r.t. x = [omega, dt, dq] (as :meth:`PrimitiveRenderer.gauss_newton`; ``sigma_px`` and
         ``depth_tau`` are unused), plus with ``w_contour`` > 0 the outline-to-mask distance term
         (:func:`~surgipose.render._mesh_kernels.contour_term`, weight w_contour * w_sil per sample and
         sqrt(px) of outline; its cost is also added to ``terms["contour"]``).
+        ``offset_prior`` (None: off) >= 0: a mask that is uniformly dilated or eroded (a segmenter's
+        boundary bias) is not fitted by moving the tool -- the outline's uniform outward shift d (px) is
+        a nuisance, solved with the state and eliminated (Schur complement), with a prior of
+        offset_prior x its own information; the cost returned is the one at the best d (to first
+        order), and what d took off is added to ``terms["offset"]`` (negative).
         Returns (JtJ (9, 9), Jtr (9,), cost, alpha (H, W))."""
         if w_rgb > 0:
             raise ValueError("the mesh renderer's Gauss-Newton pass fits silhouettes only (w_rgb must be 0)")
@@ -397,14 +403,21 @@ class MeshRenderer:
             cov = cov.copy()
         JtJ, Jtr = np.zeros((9, 9)), np.zeros(9)
         valid = np.ascontiguousarray(valid, dtype=float)
-        if want_j or w_contour > 0:
-            n, pix, Js, geo = self._samples(uvz, X, tw, vis, buf, H, W, K, fs)
+        offset = offset_prior is not None
+        if want_j or w_contour > 0 or offset:       # the offset's cost alone needs the samples' lengths only
+            n, pix, Js, geo = self._samples(uvz, X, tw, vis, buf, H, W, K, fs, want_j or w_contour > 0)
         else:
             n, pix, Js, geo = 0, np.zeros(1, np.int64), np.zeros((1, 9)), np.zeros((1, 5))
         scratch = self._gn_scratch.get((H, W))     # zero between calls (the kernel resets what it touches)
         if scratch is None:
-            scratch = self._gn_scratch[(H, W)] = (np.zeros((H * W, 9)), np.zeros(H * W, np.uint8))
-        cost = mk.gauss_newton(n, pix, Js, cov, mask, valid, float(w_sil), bool(want_j), *scratch, JtJ, Jtr)
+            scratch = self._gn_scratch[(H, W)] = (np.zeros((H * W, 10)), np.zeros(H * W, np.uint8))
+        ext = np.zeros(11 if offset else 0)
+        cost = mk.gauss_newton(n, pix, Js, geo, cov, mask, valid, float(w_sil), bool(want_j), *scratch, JtJ, Jtr, ext)
+        if offset:
+            off = eliminate_offset(JtJ, Jtr, ext, offset_prior, want_j)
+            cost += off
+            if terms is not None:
+                terms["offset"] = terms.get("offset", 0.0) + off
         if w_contour > 0:
             cc = mk.contour_term(n, pix, Js, geo, signed_distance(mask), valid, float(w_contour * w_sil),
                                  bool(want_j), JtJ, Jtr)

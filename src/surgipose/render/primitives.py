@@ -154,20 +154,31 @@ class PrimitiveRenderer:
                                                   m, v, s.sigma_px, float(s.tail), float(w_sil), float(w_mse)))
 
     def gauss_newton(self, T0, q0, K, mask, tgt_rgb, valid, w_sil: float, w_rgb: float, want_j: bool = True,
-                     sigma_px: float = 0.7, depth_tau: float = 0.5e-3):
+                     sigma_px: float = 0.7, depth_tau: float = 0.5e-3, terms: dict | None = None,
+                     offset_prior: float | None = None):
         """Normal equations of the pixel residuals w_sil * valid * (alpha - mask) and w_rgb * valid *
         (rgb - tgt_rgb) for ONE state, w.r.t. the increment x = [omega (3), dt (3), dq (3)] with
         R = exp(omega) R0, t = t0 + dt, q = q0 + dq (the Levenberg-Marquardt parameterisation), in one
-        kernel pass (numba backend).  Returns (JtJ (9, 9), Jtr (9,), cost, alpha (H, W)) as numpy."""
-        JtJ, Jtr, cost, alpha = self.gauss_newton_batch(np.asarray(T0, float).reshape(1, 4, 4),
-                                                        np.asarray(q0, float).reshape(1, 3), K, mask, tgt_rgb, valid,
-                                                        w_sil, w_rgb, want_j, sigma_px, depth_tau)
+        kernel pass (numba backend).  ``offset_prior`` (silhouette alone; None: off): the outline's
+        uniform offset is a nuisance (:func:`~surgipose.render.base.eliminate_offset`), the cost is the
+        one at its best value, and what it took off is added to ``terms["offset"]``.
+        Returns (JtJ (9, 9), Jtr (9,), cost, alpha (H, W)) as numpy."""
+        JtJ, Jtr, cost, alpha, off = self._pass(np.asarray(T0, float).reshape(1, 4, 4), np.asarray(q0, float).reshape(1, 3),
+                                                K, mask, tgt_rgb, valid, w_sil, w_rgb, want_j, sigma_px, depth_tau,
+                                                offset_prior)
+        if off is not None and terms is not None:
+            terms["offset"] = terms.get("offset", 0.0) + float(off[0])
         return JtJ[0], Jtr[0], float(cost[0]), alpha[0]
 
     def gauss_newton_batch(self, T0, q0, K, mask, tgt_rgb, valid, w_sil: float, w_rgb: float, want_j: bool = True,
-                           sigma_px: float = 0.7, depth_tau: float = 0.5e-3):
+                           sigma_px: float = 0.7, depth_tau: float = 0.5e-3, offset_prior: float | None = None):
         """:meth:`gauss_newton` for B states ``T0`` (B, 4, 4), ``q0`` (B, 3) against one observation in
         one parallel kernel pass -> (JtJ (B, 9, 9), Jtr (B, 9), cost (B,), alpha (B, H, W))."""
+        return self._pass(T0, q0, K, mask, tgt_rgb, valid, w_sil, w_rgb, want_j, sigma_px, depth_tau, offset_prior)[:4]
+
+    supports_offset = True
+
+    def _pass(self, T0, q0, K, mask, tgt_rgb, valid, w_sil, w_rgb, want_j, sigma_px, depth_tau, offset_prior):
         from ._numba_kernels import gauss_newton_pass
 
         model, links, li, a_l, b_l, RA, RB, col, _ = self._posed_consts()
@@ -175,7 +186,7 @@ class PrimitiveRenderer:
                                  np.asarray(q0, float).reshape(-1, 3), np.asarray(K, float).reshape(3, 3),
                                  np.asarray(mask, float), None if tgt_rgb is None else np.asarray(tgt_rgb, float),
                                  np.asarray(valid, float), float(w_sil), float(w_rgb), bool(want_j),
-                                 float(sigma_px), float(depth_tau))
+                                 float(sigma_px), float(depth_tau), offset_prior)
 
     def _posed_consts(self):
         if "posed" not in self._cache:
