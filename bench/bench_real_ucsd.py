@@ -103,6 +103,7 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     ours, peers, bases, tiles = [], [], [], []
     print(f"tool {model.name}; intrinsics B; {len(rows)} real frames; final refinement: {a.fine}")
+    lm = LMConfig(max_iters=10, offset_prior=a.offset_prior)     # the final refinement of each frame and its twin
     colour_ren = twin_colour_renderer(final, model)          # as the tracker draws the colour
     print(f"{'sample':>6} {'IoU':>6} {'pitch_err':>9} {'yaw_err':>8} {'jaw_err':>8} {'twin':>5} {'col_lr':>7} {'sil_lr':>7} {'peer_mm':>8} "
           f"{'peer_deg':>8} {'s':>5}")
@@ -116,7 +117,7 @@ def main():
         t0 = time.perf_counter()
         c = coarse_estimate(renderer, model, cam, mask, rgb, CoarseConfig(), fine=fine)
         Ks, obs, _ = make_views(cam, mask, rgb, 128, 96)
-        res = refine_lm(final, model, Ks, obs, torch.tensor(c.T_camera_shaft), torch.tensor(c.q), LMConfig(max_iters=10, offset_prior=a.offset_prior))
+        res = refine_lm(final, model, Ks, obs, torch.tensor(c.T_camera_shaft), torch.tensor(c.q), lm)
         dt = time.perf_counter() - t0
         T = res.T_camera_shaft[0].numpy()
         q = res.q[0].numpy()
@@ -131,7 +132,7 @@ def main():
         err_twin = np.degrees(q_model_to_dvrk(roll_twin(T, q)[1]) - enc)
         twin = float(np.abs(err_twin[:2]).sum()) < float(np.abs(err[:2]).sum())    # nearer in pitch + yaw
         # the colour cue the tracker weighs against the silhouette (the twin refined as the estimate was)
-        rt = refine_lm(final, model, Ks, obs, *map(torch.tensor, roll_twin(T, q)), LMConfig(max_iters=10, offset_prior=a.offset_prior))
+        rt = refine_lm(final, model, Ks, obs, *map(torch.tensor, roll_twin(T, q)), lm)
         ce = [twin_colour_error(colour_ren, model, cam, mask, rgb, S, qq)
               for S, qq in ((T, q), (rt.T_camera_shaft[0].numpy(), rt.q[0].numpy()))]
         lr = math.log(ce[1] / ce[0]) if min(ce) > 0 and np.isfinite(ce).all() else float("nan")

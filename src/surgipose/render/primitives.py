@@ -171,14 +171,16 @@ class PrimitiveRenderer:
         return JtJ[0], Jtr[0], float(cost[0]), alpha[0]
 
     def gauss_newton_batch(self, T0, q0, K, mask, tgt_rgb, valid, w_sil: float, w_rgb: float, want_j: bool = True,
-                           sigma_px: float = 0.7, depth_tau: float = 0.5e-3, offset_prior: float | None = None):
+                           sigma_px: float = 0.7, depth_tau: float = 0.5e-3):
         """:meth:`gauss_newton` for B states ``T0`` (B, 4, 4), ``q0`` (B, 3) against one observation in
         one parallel kernel pass -> (JtJ (B, 9, 9), Jtr (B, 9), cost (B,), alpha (B, H, W))."""
-        return self._pass(T0, q0, K, mask, tgt_rgb, valid, w_sil, w_rgb, want_j, sigma_px, depth_tau, offset_prior)[:4]
+        return self._pass(T0, q0, K, mask, tgt_rgb, valid, w_sil, w_rgb, want_j, sigma_px, depth_tau, None)[:4]
 
     supports_offset = True
 
     def _pass(self, T0, q0, K, mask, tgt_rgb, valid, w_sil, w_rgb, want_j, sigma_px, depth_tau, offset_prior):
+        """The kernel pass (:func:`~surgipose.render._numba_kernels.gauss_newton_pass`): its four outputs and
+        what the offset took off each state's cost (None without ``offset_prior``)."""
         from ._numba_kernels import gauss_newton_pass
 
         model, links, li, a_l, b_l, RA, RB, col, _ = self._posed_consts()
