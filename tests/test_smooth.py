@@ -354,3 +354,45 @@ def test_information_smoothing_survives_directions_no_frame_shows(builtin_tool):
         yaw, yaw_m = s.dvrk[:, 1], med.dvrk[:, 1]
         assert yaw.min() > yaw_m.min() - 0.05 and yaw.max() < yaw_m.max() + 0.05
         assert np.abs(yaw - yaw_m).max() < 0.3
+
+
+@pytest.mark.parametrize("kind", ["mesh", "cones"])
+def test_frame_information_with_the_mask_offset_eliminated(builtin_tool, kind):
+    """With ``offset_prior`` the information is the state's with the mask's uniform dilation / erosion
+    eliminated: the plain information less one positive rank-1 term (the Schur complement of the
+    offset's column), less depth information (a mask's width tells depth and offset alike), and a
+    cost no higher than the plain one on a dilated mask."""
+    import torch
+    from scipy.ndimage import binary_dilation
+
+    from surgipose.camera import Camera
+    from surgipose.render.mesh import MeshRenderer
+    from surgipose.smooth import frame_information
+
+    from runs_helpers import smooth_trajectory
+
+    cam = Camera(np.array([[450.0, 0, 159.5], [0, 450.0, 119.5], [0, 0, 1]]), 320, 240)
+    _, T, q = smooth_trajectory(2)
+    mesh = MeshRenderer(builtin_tool)
+    if kind == "mesh":
+        r = mesh
+    else:
+        from surgipose.render.fit import get_primitives
+        from surgipose.render.primitives import PrimitiveRenderer
+
+        r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    masks = {i: binary_dilation(mesh.render(torch.tensor(T[i])[None], torch.tensor(q[i])[None], torch.tensor(cam.K),
+                                            (240, 320)).alpha[0].numpy() > 0.5) for i in range(2)}
+    tab = KinematicsTable.from_states(builtin_tool, np.arange(2), np.arange(2) / 30.0, T, q, {})
+    H, c = frame_information(r, tab, cam, masks.get)
+    Ho, co = frame_information(r, tab, cam, masks.get, offset_prior=0.1)
+    for i in range(2):
+        D = H[i] - Ho[i]
+        w = np.linalg.eigvalsh(D)
+        # per crop one rank-1 term: at most two positive eigenvalues, none negative
+        assert w.min() > -1e-9 * w.max() and w.max() > 1e-3 * np.abs(H[i]).max()
+        assert (w > 1e-6 * w.max()).sum() <= 2
+        e = np.zeros(9)
+        e[5] = 1.0                                          # the increment's depth (camera z) translation
+        assert e @ Ho[i] @ e < e @ H[i] @ e
+        assert co[i] < c[i]

@@ -227,14 +227,15 @@ def _local(table: KinematicsTable, cfg: SmoothConfig, same, T, d):
 
 
 def frame_information(renderer, table: KinematicsTable, camera, masks, crop_size: int = 128, full_size: int = 64,
-                      sigma_px: float = 0.35, depth_tau: float = 0.5e-3, progress=None):
+                      sigma_px: float = 0.35, depth_tau: float = 0.5e-3, progress=None, offset_prior: float | None = None):
     """Each valid row's Gauss-Newton information: ``J^T J`` (9, 9) of the silhouette residuals of its
     frame's mask at the row's state, in the Levenberg-Marquardt increments ``[omega, dt, dq]`` (rotation
     ``Exp(omega) R``), over the tracker's two crops (whole mask and distal end, each weighted by 1 /
     (its valid pixels x 2), as :func:`~surgipose.refine.refine_lm`), and the fit's cost there.
     ``renderer``: one with a ``gauss_newton`` pass (the tracker's final renderer); ``masks``: frame
     index -> boolean mask or None (as the tracker read it); ``sigma_px``, ``depth_tau``: the render
-    settings of the fit (:class:`~surgipose.render.base.RenderSettings`).  Rows that are not valid, or
+    settings of the fit (:class:`~surgipose.render.base.RenderSettings`); ``offset_prior``: the fit's
+    mask-offset nuisance (:attr:`surgipose.refine.LMConfig.offset_prior`, :func:`view_information`).  Rows that are not valid, or
     whose mask is missing or empty, get H = 0 and cost NaN.  -> (H (N, 9, 9), cost (N,))."""
     from .crop import make_views
 
@@ -249,22 +250,29 @@ def frame_information(renderer, table: KinematicsTable, camera, masks, crop_size
         if m is None or not np.any(m):
             continue
         Ks, obs, _ = make_views(camera, np.asarray(m, dtype=bool), None, crop_size, full_size)   # the tracker's crops
-        H[i], cost[i] = view_information(renderer, table.T_camera_shaft[i], table.q[i], Ks, obs, sigma_px, depth_tau)
+        H[i], cost[i] = view_information(renderer, table.T_camera_shaft[i], table.q[i], Ks, obs, sigma_px, depth_tau,
+                                         offset_prior)
     return H, cost
 
 
-def view_information(renderer, T_camera_shaft, q, Ks, obs, sigma_px: float = 0.35, depth_tau: float = 0.5e-3):
+def view_information(renderer, T_camera_shaft, q, Ks, obs, sigma_px: float = 0.35, depth_tau: float = 0.5e-3,
+                     offset_prior: float | None = None):
     """One frame's Gauss-Newton information and cost (:func:`frame_information`) at the state
     (``T_camera_shaft``, ``q``) from its crops (``Ks``, ``obs``: :func:`surgipose.crop.make_views`)
-    -> (H (9, 9), cost)."""
+    -> (H (9, 9), cost).  ``offset_prior`` (None: off), for a fit that had the mask's uniform
+    dilation / erosion as a nuisance (:attr:`surgipose.refine.LMConfig.offset_prior`, renderers with
+    ``supports_offset``): the information of the state with that offset eliminated (what a mask's
+    width tells about depth is shared with the offset), and the cost at the best offset."""
     from .refine import valid_pixels
 
     H, c = np.zeros((9, 9)), 0.0
+    extra = ({"offset_prior": offset_prior} if offset_prior is not None and getattr(renderer, "supports_offset", False)
+             else {})
     for K, o in zip(Ks, obs):
         v, npx = valid_pixels(o)
         a, _, ci, _ = renderer.gauss_newton(np.asarray(T_camera_shaft, dtype=np.float64), np.asarray(q, dtype=np.float64),
                                             np.asarray(K.numpy(), dtype=np.float64), o.mask.numpy(), None, v,
-                                            math.sqrt(1.0 / (npx * len(Ks))), 0.0, True, sigma_px, depth_tau)
+                                            math.sqrt(1.0 / (npx * len(Ks))), 0.0, True, sigma_px, depth_tau, **extra)
         H += a
         c += ci
     return H, c

@@ -38,6 +38,9 @@ class TrackConfig:
     report_sd: bool = True             # each row's standard deviations (smooth.information_sd: wrist pitch, yaw, jaw
                                        # in rad, tool tip in m) from its fit's Gauss-Newton information, in the
                                        # table's columns pitch_sd ... tip_sd: where the silhouette stops telling a joint
+    information_offset: float | None = OFFSET_PRIOR   # that information (and the "information" smoother's) with the
+                                       # mask's uniform dilation / erosion eliminated as the per-frame LMs do
+                                       # (smooth.view_information; None: the plain Gauss-Newton information)
     crop_size: int = 128               # distal crop (wrist, jaws)
     full_size: int = 64                # whole-mask crop (shaft axis)
     min_iou: float = 0.8               # hard IoU in the distal crop; below: re-initialise (coarse)
@@ -272,7 +275,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             for r in pending:
                 if r.get("_state") is not None and r["_views"] is not None:
                     Hc = view_information(final, *r["_state"], *r["_views"][:2], cfg.exact_lm.render.sigma_px,
-                                          cfg.exact_lm.render.depth_tau)
+                                          cfg.exact_lm.render.depth_tau, cfg.information_offset)
                     if information is not None:
                         information[r["frame"]] = Hc
                     if cfg.report_sd:
@@ -1143,7 +1146,7 @@ def tracked_information(renderer, table, camera: Camera, masks, cfg: TrackConfig
     H, cost = frame_information(renderer, table, camera,
                                 lambda i: None if i in known else usable_mask(masks(i), cfg), cfg.crop_size,
                                 cfg.full_size, cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau,
-                                progress=progress)
+                                progress=progress, offset_prior=cfg.information_offset)
     for k, f in enumerate(table.frame):
         if int(f) in known:
             H[k], cost[k] = known[int(f)]
