@@ -212,12 +212,31 @@ def test_jaw_scan_frees_a_stuck_jaw_and_leaves_the_truth(setup):
         start = qg.copy()
         start[j] += np.radians(30.0) if j == 1 else np.radians(-30.0)
         assert model.spec.limits.contains(start)
-        q = jaw_scan(r, model, cam, mask, wins[-1], Tg, start, cfg)
-        assert q is not None and model.spec.limits.contains(q)
+        qs = jaw_scan(r, model, cam, mask, wins[-1], Tg, start, cfg)
+        assert qs is not None and qs.shape[1:] == (3,) and 1 <= len(qs) <= 3
+        q = qs[0]                                       # best first
+        assert model.spec.limits.contains(q)
         assert np.degrees(abs(q[j] - qg[j])) <= cfg.scan_step_deg / 2 + 1e-6
         others = [k for k in range(3) if k != j]
         np.testing.assert_allclose(q[others], start[others])
     assert jaw_scan(r, model, cam, mask, wins[-1], Tg, qg, cfg) is None
+
+
+def test_jaw_scan_turns_both_jaws_together(setup):
+    """A jaw pair at the wrong yaw (both jaws 30 deg off, the opening right), which no one jaw's turn
+    reaches without opening the pair: jaw_scan's yaw line returns the yaw within half a scan step, the
+    opening and the wrist pitch as they were."""
+    from surgipose.coarse import jaw_scan
+    from surgipose.joints import q_model_to_dvrk
+
+    model, r, cam, Tg, qg, mask, cfg, wins = _open_jaw_frame(setup)
+    start = qg + np.radians([0.0, 30.0, 30.0])
+    assert model.spec.limits.contains(start)
+    qs = jaw_scan(r, model, cam, mask, wins[-1], Tg, start, cfg)
+    assert qs is not None
+    d = np.degrees(q_model_to_dvrk(qs[0]) - q_model_to_dvrk(qg))      # (pitch, yaw, jaw)
+    assert abs(d[1]) <= cfg.scan_step_deg / 2 + 1e-6
+    np.testing.assert_allclose(np.degrees(q_model_to_dvrk(qs[0]))[[0, 2]], np.degrees(q_model_to_dvrk(start))[[0, 2]])
 
 
 def torch_t(x):

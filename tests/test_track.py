@@ -285,7 +285,7 @@ def test_a_noisy_videos_scheduled_search_keeps_a_jump_on_strong_evidence_only(
         return one(*a, **k)
 
     monkeypatch.setattr(trk, "joint_recheck", recheck)
-    monkeypatch.setattr(trk, "jaw_scan", lambda *a: None)
+    monkeypatch.setattr(trk, "jaw_scan", lambda *a, **k: None)
     monkeypatch.setattr(trk, "_one", spy)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
     cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0 if blob == 4 else 10,
@@ -334,7 +334,7 @@ def test_a_cost_rise_on_a_clean_video_searches_the_jaws(tmp_path, builtin_tool, 
         m = ms[i]
         return ndi.binary_dilation(m, iterations=3) if i == 20 else m
 
-    def scan(renderer, model, camera, m, win, T, q, ccfg):
+    def scan(renderer, model, camera, m, win, T, q, ccfg, yaw=True):
         scans.append(now[-1])
         return None
 
@@ -398,7 +398,7 @@ def test_a_smaller_cost_rise_on_a_noisy_video_searches_and_the_next_frame_decide
         return one(*a, **k)
 
     monkeypatch.setattr(trk, "joint_recheck", recheck)
-    monkeypatch.setattr(trk, "jaw_scan", lambda *a: scans.append(now[-1]) and None)
+    monkeypatch.setattr(trk, "jaw_scan", lambda *a, **k: scans.append(now[-1]) and None)
     monkeypatch.setattr(trk, "_one", spy)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
     cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_noisy=rise, joint_rise_defer=defer,
@@ -1775,3 +1775,43 @@ def test_a_suspect_fit_is_refined_further_before_a_coarse_search(tmp_path, built
         assert loss[7] < 0.2 * loss[6] and loss[7] < 1.5 * np.max(loss[:6])     # as well as any tracked frame
     else:
         assert summary["deep_fits"] == {"run": 1 if deep and exact else 0, "kept": 0} and coarse == [7]
+
+
+@pytest.mark.parametrize("noisy,ref_deep,cand_deep,kept", [(False, 1.0, 0.85, True), (False, 0.9, 0.85, False),
+                                                           (True, 0.9, 0.5, True)])
+def test_exact_mode_joint_check_compares_answers_and_track_refined_alike(builtin_tool, video, monkeypatch, noisy,
+                                                                         ref_deep, cand_deep, kept):
+    """On a clean video the wrist / jaw search's answers are refined ``joint_iters`` mesh iterations and
+    compared with the track refined as long (an answer 0.85x the frame's 3-iteration fit is not kept
+    where the track itself, refined further, costs 0.9x: it must beat joint_gain x that); the jaw scan
+    includes the yaw line.  On a noisy video both stay as the frame refines them, and the scan's jaw
+    lines alone decide."""
+    import surgipose.track as tr
+    from surgipose.track import TrackConfig, _one
+
+    cones, mesh, cam, m, views, prev, truth = _exact_frame(builtin_tool, video)
+    cfg = TrackConfig()
+    cand = prev[1] + np.radians([0.0, 8.0, 8.0])
+    calls, yaws = [], []
+
+    def finish(fine, model, v, T, q, it0, c, mode):
+        deep = c.exact_lm.max_iters == cfg.joint_iters
+        is_cand = np.allclose(q, cand)
+        calls.append((deep, is_cand))
+        cost = {(False, False): 1.0, (True, False): ref_deep, (False, True): 0.85, (True, True): cand_deep}
+        return T, np.array(q, float), cost[(deep, is_cand)], 1.0, it0 + 1
+
+    def scan(renderer, model, camera, mask, win, T, q, ccfg, yaw=True):
+        yaws.append(yaw)
+        return cand[None]
+
+    monkeypatch.setattr(tr, "_finish", finish)
+    monkeypatch.setattr(tr, "jaw_scan", scan)
+    monkeypatch.setattr(tr, "joint_recheck", lambda *a, **k: None)
+    res = _one(cones, builtin_tool, cam, m, None, prev, None, cfg, False, {}, True, fine=mesh, mode="exact",
+               usual_cost=1.0, no_coarse=True, views=views, jaws=True, noisy=noisy)
+    assert res[0] == "tracked"
+    assert yaws == [not noisy]
+    assert ((True, True) in calls and (True, False) in calls) == (not noisy)
+    assert all(not d for d, _ in calls) == noisy
+    assert np.allclose(res[2], cand) == kept

@@ -505,6 +505,18 @@ def _joint_lines(q, joints, cfg: CoarseConfig, limits) -> np.ndarray:
     return cand[limits.contains(cand)]
 
 
+def _yaw_line(q, cfg: CoarseConfig, limits) -> np.ndarray:
+    """Joint values from ``q`` with both jaws turned together (the dVRK yaw set to every
+    ``cfg.scan_step_deg`` step of [-90, 90] deg, the jaw opening and the wrist pitch held), within the
+    coupled ``limits`` -> (N, 3)."""
+    q = np.asarray(q, float)
+    vals = np.radians(np.arange(-90.0, 90.0 + 1e-9, cfg.scan_step_deg))
+    half = 0.5 * (q[1] - q[2])
+    cand = np.repeat(q[None], len(vals), 0)
+    cand[:, 1], cand[:, 2] = vals + half, vals - half
+    return cand[limits.contains(cand)]
+
+
 @lru_cache(maxsize=8)
 def _joint_grid(pitch_deg: tuple, yaw_deg: tuple, jaw_deg: tuple, limits) -> np.ndarray:
     """Model joints (N, 3) of the dVRK pitch x yaw x jaw grid inside ``limits`` (built once per grid)."""
@@ -529,21 +541,35 @@ def _joint_search(renderer, model, K, obs, T, q, cfg: CoarseConfig, weights: Los
 
 
 def jaw_scan(renderer, model, camera: Camera, mask: np.ndarray, window, T, q, cfg: CoarseConfig | None = None,
-             gain: float = 0.98):
-    """Each jaw alone from ``q`` (the other joints held) over its range in ``cfg.scan_step_deg`` steps,
-    scored on the distal crop ``window`` at ``cfg.score_size`` by the mean squared silhouette
-    difference alone -> joints scoring under ``gain`` x ``q``'s, or None.  The tracker runs it with
-    the exact mesh: a jaw that lay hidden along the other parts while the view was ambiguous can sit on
-    a local minimum of its own once it shows (the LM cannot cross back), between the wrist / jaw grid's
-    points; the soft IoU's edge term, the same for every jaw angle, would hide the difference."""
+             gain: float = 0.98, yaw: bool = True):
+    """Each jaw alone from ``q`` (the other joints held), and both jaws turned together (the dVRK yaw,
+    the opening held: :func:`_yaw_line`), over their ranges in ``cfg.scan_step_deg`` steps, scored on
+    the distal crop ``window`` at ``cfg.score_size`` by the mean squared silhouette difference alone
+    -> the best joints of each of those three lines that score under ``gain`` x ``q``'s, best first
+    ((N, 3), N <= 3), or None.  The tracker runs it with the exact mesh and refines each: a jaw that
+    lay hidden along the other parts while the view was ambiguous can sit on a local minimum of its
+    own once it shows (the LM cannot cross back), between the wrist / jaw grid's points; a closed
+    pair can sit at the wrong yaw, which no one jaw's turn reaches (it opens the pair: dvrk_model
+    tissue lift seed 6, exact masks, yaw 44 deg where the truth had 16); the soft IoU's edge term, the
+    same for every jaw angle, would hide the difference.  ``yaw`` False: the two jaws' lines alone."""
     cfg = cfg or CoarseConfig()
     T, q = np.asarray(T, float), np.asarray(q, float)
     obs, K, _ = make_observation(camera, mask, None, window, cfg.score_size, torch.float32)
     w = replace(cfg.weights, rgb=0.0, silhouette=0.0)
-    cand = np.concatenate([_joint_lines(q, (1, 2), cfg, model.spec.limits), q[None]])     # q itself last
-    sc = _score_at(renderer, obs, K, T, cand, w)
-    i = int(torch.argmin(sc))
-    return cand[i] if float(sc[i]) < gain * float(sc[-1]) else None
+    lines = [_joint_lines(q, (j,), cfg, model.spec.limits) for j in (1, 2)]
+    if yaw:
+        lines.append(_yaw_line(q, cfg, model.spec.limits))
+    sc = _score_at(renderer, obs, K, T, np.concatenate(lines + [q[None]]), w).numpy()     # q itself last
+    best, at = [], 0
+    for c in lines:
+        if len(c):
+            i = at + int(np.argmin(sc[at:at + len(c)]))
+            if sc[i] < gain * sc[-1]:
+                best.append((float(sc[i]), c[i - at]))
+        at += len(c)
+    if not best:
+        return None
+    return np.array([b[1] for b in sorted(best, key=lambda b: b[0])])
 
 
 def _joint_scan(renderer, model, K, obs, T, q, cost: float, cfg: CoarseConfig, weights: LossWeights):

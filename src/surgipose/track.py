@@ -128,6 +128,12 @@ class TrackConfig:
                                        # velocity prediction over the gap (and, "exact" mode, the search state), not
                                        # from the last state unmoved (0: never; the 1200-frame dvrk_model video: 3 of
                                        # its 12 coarse searches followed a one-frame gap, whose unmoved start fit badly)
+    joint_iters: int = 10              # "exact" mode, clean video: the wrist / jaw search's answers are refined this
+                                       # many mesh LM iterations (to deep_tol), and so is the tracked fit they are
+                                       # compared with (0: the frame's own exact_lm): a jaw that was stuck needs the shaft's pose
+                                       # to follow it, more than a frame's few iterations (dvrk_model tissue lift
+                                       # seed 6, exact masks: a stuck jaw's right value cost 2.1e-4 after 3
+                                       # iterations, 9.5e-5 after 30, the track 4.4e-4 / 3.6e-4)
     deep_iters: int = 30               # "exact" mode: a suspect fit is first refined further from where it ended (the
     deep_tol: float = 1e-4             # mesh on both crops, this many LM iterations to this tolerance) and kept, without
                                        # the coarse search, where that brings it under the suspect threshold: 4 of the 5
@@ -710,22 +716,33 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                         and not (rise_cap is not None and tracked[3] > rise_cap))
                 if (joint_check or rise) and cfg.method == "lm":
                     tj = time.perf_counter()
+                    exact = mode == "exact"
+                    # on a clean video the search's answers are refined deeper and the jaws' yaw is scanned too;
+                    # on a noisy one, as a frame is, and the best jaw line alone (a jaw's cost is a weak cue
+                    # there: both measured 0.778 -> 0.771 within on dvrk_model's noisy rows, bench seeds 1-8)
+                    deep = exact and cfg.joint_iters > 0 and not noisy
+                    jcfg = (replace(cfg, exact_lm=replace(cfg.exact_lm, max_iters=cfg.joint_iters, tol=cfg.deep_tol))
+                            if deep else cfg)
                     b = joint_recheck(renderer, model, camera, mask, wins[-1], Ks, obs, tracked[1], tracked[2],
                                       cfg.coarse)
                     if b is not None and fine is not None:
-                        b = finish(b[0], b[1], 0)
+                        b = _finish(fine, model, views, b[0], b[1], 0, jcfg, mode)
                     if jaws:
-                        exact = mode == "exact"
                         qs = jaw_scan(fine if exact else renderer, model, camera, mask, wins[-1], tracked[1],
-                                      tracked[2], cfg.coarse)
-                        b2 = None              # refined as the frame is ("exact": the mesh LM alone)
-                        if qs is not None:
-                            b2 = finish(tracked[1], qs, 0) if exact else fit((tracked[1], qs), np.zeros(3), None)[0]
-                        if b2 is not None and (b is None or b2[2] < b[2]):
-                            b = b2
+                                      tracked[2], cfg.coarse, yaw=not noisy)
+                        # each line's best refined as the frame is ("exact": the mesh LM alone); the lowest cost
+                        for qj in (qs if qs is not None else [])[:3 if not noisy else 1]:
+                            b2 = (_finish(fine, model, views, tracked[1], qj, 0, jcfg, mode) if exact
+                                  else fit((tracked[1], qj), np.zeros(3), None)[0])
+                            if b2 is not None and (b is None or b2[2] < b[2]):
+                                b = b2
+                    ref = tracked[3]          # what an answer must beat: the track refined as long as the answers
+                    if deep and b is not None:
+                        d = _finish(fine, model, views, tracked[1], tracked[2], 0, jcfg, mode)
+                        ref = min(ref, d[2]) if d is not None else ref
                     add("joint_check", tj)
                     stage["n_joint_checks"] = stage.get("n_joint_checks", 0) + 1
-                    if (b is not None and b[2] < cfg.joint_gain * tracked[3] and b[3] >= cfg.min_iou
+                    if (b is not None and b[2] < cfg.joint_gain * ref and b[3] >= cfg.min_iou
                             and not (noisy and not rise and _weak_jump(model, tracked, b, cfg, suspect))):
                         stage["n_joint_kept"] = stage.get("n_joint_kept", 0) + 1
                         if defer is not None and not joint_check:
