@@ -242,21 +242,19 @@ def test_information_method_needs_matching_information(builtin_tool):
         SmoothConfig(method="information", accel_position=0.0)
 
 
-@pytest.mark.parametrize("kind", ["mesh", "cones"])
-def test_frame_information_is_the_fits_gauss_newton_matrix(builtin_tool, kind):
-    """frame_information on rendered masks: symmetric positive semi-definite, a near-zero cost at the
-    true state and more at a moved one, zero for a frame without a mask; its gradient-free quadratic
-    predicts the cost of a small move (H is the J^T J of that cost)."""
+def _information_scene(builtin_tool, kind, n, grow: bool = False):
+    """A 320 x 240 camera, ``n`` states of a smooth trajectory, the renderer ``kind`` ("mesh" | "cones")
+    and the mesh's masks of the first two states (``grow``: dilated by 1 px) -> (cam, T, q, r, masks)."""
     import torch
+    from scipy.ndimage import binary_dilation
 
     from surgipose.camera import Camera
     from surgipose.render.mesh import MeshRenderer
-    from surgipose.smooth import frame_information
 
     from runs_helpers import smooth_trajectory
 
     cam = Camera(np.array([[450.0, 0, 159.5], [0, 450.0, 119.5], [0, 0, 1]]), 320, 240)
-    _, T, q = smooth_trajectory(3)
+    _, T, q = smooth_trajectory(n)
     mesh = MeshRenderer(builtin_tool)
     if kind == "mesh":
         r = mesh
@@ -265,8 +263,22 @@ def test_frame_information_is_the_fits_gauss_newton_matrix(builtin_tool, kind):
         from surgipose.render.primitives import PrimitiveRenderer
 
         r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    masks = {i: mesh.render(torch.tensor(T[i])[None], torch.tensor(q[i])[None], torch.tensor(cam.K),
-                         (240, 320)).alpha[0].numpy() > 0.5 for i in range(2)}
+    masks = {}
+    for i in range(2):
+        m = mesh.render(torch.tensor(T[i])[None], torch.tensor(q[i])[None], torch.tensor(cam.K),
+                        (240, 320)).alpha[0].numpy() > 0.5
+        masks[i] = binary_dilation(m) if grow else m
+    return cam, T, q, r, masks
+
+
+@pytest.mark.parametrize("kind", ["mesh", "cones"])
+def test_frame_information_is_the_fits_gauss_newton_matrix(builtin_tool, kind):
+    """frame_information on rendered masks: symmetric positive semi-definite, a near-zero cost at the
+    true state and more at a moved one, zero for a frame without a mask; its gradient-free quadratic
+    predicts the cost of a small move (H is the J^T J of that cost)."""
+    from surgipose.smooth import frame_information
+
+    cam, T, q, r, masks = _information_scene(builtin_tool, kind, 3)
     tab = KinematicsTable.from_states(builtin_tool, np.arange(3), np.arange(3) / 30.0, T, q, {})
     H, c = frame_information(r, tab, cam, masks.get)
     assert H.shape == (3, 9, 9) and np.allclose(H, np.swapaxes(H, 1, 2))
@@ -362,27 +374,9 @@ def test_frame_information_with_the_mask_offset_eliminated(builtin_tool, kind):
     eliminated: the plain information less one positive rank-1 term (the Schur complement of the
     offset's column), less depth information (a mask's width tells depth and offset alike), and a
     cost no higher than the plain one on a dilated mask."""
-    import torch
-    from scipy.ndimage import binary_dilation
-
-    from surgipose.camera import Camera
-    from surgipose.render.mesh import MeshRenderer
     from surgipose.smooth import frame_information
 
-    from runs_helpers import smooth_trajectory
-
-    cam = Camera(np.array([[450.0, 0, 159.5], [0, 450.0, 119.5], [0, 0, 1]]), 320, 240)
-    _, T, q = smooth_trajectory(2)
-    mesh = MeshRenderer(builtin_tool)
-    if kind == "mesh":
-        r = mesh
-    else:
-        from surgipose.render.fit import get_primitives
-        from surgipose.render.primitives import PrimitiveRenderer
-
-        r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    masks = {i: binary_dilation(mesh.render(torch.tensor(T[i])[None], torch.tensor(q[i])[None], torch.tensor(cam.K),
-                                            (240, 320)).alpha[0].numpy() > 0.5) for i in range(2)}
+    cam, T, q, r, masks = _information_scene(builtin_tool, kind, 2, grow=True)
     tab = KinematicsTable.from_states(builtin_tool, np.arange(2), np.arange(2) / 30.0, T, q, {})
     H, c = frame_information(r, tab, cam, masks.get)
     Ho, co = frame_information(r, tab, cam, masks.get, offset_prior=0.1)
