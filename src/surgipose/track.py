@@ -621,7 +621,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     the caller; None: made here.
     ``rise_cost``: a tracked fit costing more than this also runs the wrist / jaw search (as ``joint_check``);
     ``rise_cap``: ... but not one costing more than this (a noisy video: a bad mask is left to the suspect rule);
-    ``jaws``: that search also scans each jaw alone (:func:`surgipose.coarse.jaw_scan`);
+    ``jaws``: that search also scans each jaw alone, and on a clean video (not ``noisy``) both jaws turned
+    together (:func:`surgipose.coarse.jaw_scan`);
     ``defer``: a dict: that search's winning answer is put in ``defer["state"]`` (for the next frame's second
     start, ``alt``) instead of replacing this frame's fit.
     ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``).
@@ -730,7 +731,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     if jaws:
                         qs = jaw_scan(fine if exact else renderer, model, camera, mask, wins[-1], tracked[1],
                                       tracked[2], cfg.coarse, yaw=not noisy)
-                        # each line's best refined as the frame is ("exact": the mesh LM alone); the lowest cost
+                        # each line's best refined as the answers are ("exact": the mesh LM alone); the lowest cost
                         for qj in (qs if qs is not None else [])[:3 if not noisy else 1]:
                             b2 = (_finish(fine, model, views, tracked[1], qj, 0, jcfg, mode) if exact
                                   else fit((tracked[1], qj), np.zeros(3), None)[0])
