@@ -732,7 +732,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                         qs = jaw_scan(fine if exact else renderer, model, camera, mask, wins[-1], tracked[1],
                                       tracked[2], cfg.coarse, yaw=not noisy)
                         # each line's best refined as the answers are ("exact": the mesh LM alone); the lowest cost
-                        for qj in (qs if qs is not None else [])[:3 if not noisy else 1]:
+                        for qj in ([] if qs is None else qs[:1] if noisy else qs):
                             b2 = (_finish(fine, model, views, tracked[1], qj, 0, jcfg, mode) if exact
                                   else fit((tracked[1], qj), np.zeros(3), None)[0])
                             if b2 is not None and (b is None or b2[2] < b[2]):
