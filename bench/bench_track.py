@@ -1,11 +1,13 @@
 """Tracking benchmark on the project's synthetic videos: ADE / FDE / depth bias / joint errors /
 within 5 mm & 5 deg and fps per configuration.  Run:
     MUJOCO_GL=egl .venv/bin/python bench/bench_track.py [--frames 60] [--tool URDF] [--init coarse|gt] [--size WxH --fx F]
+        [--save DIR]
 ``twin_5``: frames not within 5 mm / 5 deg of the truth but of its 180-degree roll twin (the same
 silhouette; see :func:`surgipose.joints.roll_twin`).  ``--init gt`` starts the first frame from the ground truth (an oracle, to measure the tracker alone);
 the default starts from the coarse estimator, as `surgipose track` does."""
 import argparse
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -54,6 +56,9 @@ def main():
     ap.add_argument("--size", default="640x480", help="video size WxH (another camera: a check that nothing is tuned "
                     "to the default one)")
     ap.add_argument("--fx", type=float, default=900.0, help="focal length in pixels (fy = fx, principal point at the centre)")
+    ap.add_argument("--save", type=Path, default=None,
+                    help="keep each row's tables here: TRAJ_MASKS.csv (raw), TRAJ_gt.csv and, with the information "
+                         "smoother, TRAJ_MASKS_information.npz (H, cost), to re-smooth or inspect without re-tracking")
     ap.add_argument("--seed", type=int, default=1, help="seed of the synthetic videos (their motion noise, masks, "
                     "scene): other seeds are other videos of the same trajectories")
     a = ap.parse_args()
@@ -106,13 +111,19 @@ def main():
                 est = read_csv(out)
                 sc = summ["status_counts"]
                 ms_frame = summ["ms_per_frame_median"]
-                runs = [(mk, est)]
+                runs, info = [(mk, est)], None
                 if a.smooth > 1:
                     tag = {"local": "sm", "median": "med", "information": "inf"}[a.smooth_method]
                     info = (tracked_information(fine or renderer, est, cam, lambda i: ms[i], cfg, known=made)
                             if made is not None else None)
                     runs.append((f"{mk}+{tag}{a.smooth}",
                                  smooth_table(est, model, SmoothConfig(a.smooth, method=a.smooth_method), info)))
+                if a.save is not None:
+                    a.save.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(out, a.save / f"{traj}_{mk}.csv")
+                    shutil.copyfile(paths["gt"], a.save / f"{traj}_gt.csv")
+                    if info is not None:
+                        np.savez(a.save / f"{traj}_{mk}_information.npz", H=info[0], cost=info[1])
                 pooled.setdefault(mk, []).extend(_sd_frames(est, gt, model))
                 for label, tab in runs:
                     r = evaluate(tab, gt, model=model)
