@@ -390,3 +390,33 @@ def test_frame_information_with_the_mask_offset_eliminated(builtin_tool, kind):
         e[5] = 1.0                                          # the increment's depth (camera z) translation
         assert e @ Ho[i] @ e < e @ H[i] @ e
         assert co[i] < c[i]
+
+
+def test_an_unseen_yaw_comes_to_rest_instead_of_running_on(builtin_tool):
+    """A yaw seen while it turns at 3 deg / frame, then hidden to the segment's end (its information
+    ~0, as a closed jaw pair seen edge-on gives) while the fits hold it still: the constant-velocity
+    prior alone runs it on at its last speed, into the 80 deg limit (67 deg past the fits; a tracked
+    built-in tissue lift went from 2.9 to 6.7 mm ADE that way). The yaw's velocity prior brings it to
+    rest within 13 deg of the fits, the seen frames still kept."""
+    n, seen = 60, 12
+    t = np.arange(n) / 30.0
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.stack([0.9 + 0.3 * t, 0.2 * t, 0.5 + 0.1 * t], 1)).as_matrix()
+    T[:, :3, 3] = np.stack([0.01 * t, -0.005 * t, 0.09 + 0.01 * t], 1)
+    yaw = np.radians(np.minimum(np.arange(n), seen - 1) * 3.0 - 20.0)
+    q = q_dvrk_to_model(np.stack([0.2 + 0 * t, yaw, 0.3 + 0 * t], 1))
+    tab = KinematicsTable.from_states(builtin_tool, np.arange(n), t, T, q,
+                                      {"status": np.array(["reinitialised"] + ["tracked"] * (n - 1), dtype=object)})
+    H = np.tile(np.diag([1e4] * 6 + [1e4, 1e4, 1e4]), (n, 1, 1))
+    H[seen:, 7:, 7:] = 1e4 * np.array([[1.0, -1.0], [-1.0, 1.0]]) / 2      # the jaw opening seen, the yaw not
+    ends = {}
+    for v in (None, SmoothConfig().velocity_yaw):
+        s = smooth_table(tab, builtin_tool, SmoothConfig(5, method="information", velocity_yaw=v),
+                         information=(H, np.ones(n)))
+        ends[v] = np.degrees(s.dvrk[:, 1] - tab.dvrk[:, 1])
+        assert np.abs(ends[v][2:seen - 3]).max() < 1.0                  # the seen turn is kept either way
+    assert ends[None][-1] > 40.0
+    rest = ends[SmoothConfig().velocity_yaw][-10:]
+    assert np.abs(rest).max() < 15.0 and np.ptp(rest) < 0.5
+    with pytest.raises(ValueError, match="velocity_yaw"):
+        SmoothConfig(velocity_yaw=0.0)

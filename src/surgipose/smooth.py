@@ -27,10 +27,13 @@ the tracker estimates (``SmoothConfig.method``):
   video's median fit cost (clean masks weigh more than noisy ones), says how far the frame may move in
   which direction; a constant-velocity prior (second differences of the shaft pose and model joints over
   time, standard deviations ``accel_position`` m/s^2, ``accel_rotation`` rad/s^2, ``accel_joints``
-  rad/s^2) joins the frames.  The state minimising ``sum_i d_i^T (k H_i) d_i + sum_i |a_i / sigma|^2``
+  rad/s^2) joins the frames, and a weak prior on the wrist yaw's first differences (std ``velocity_yaw``
+  rad/s) brings a yaw that no frame shows to rest instead of running it on at its last seen speed.
+  The state minimising ``sum_i d_i^T (k H_i) d_i + sum_i |a_i / sigma|^2``
   (``d_i``: the departure from the frame's median-filtered fit, in the fit's increments ``[omega, dt,
   dq]``, rotation ``Exp(omega) R``; ``a_i``: the second difference) is found by Gauss-Newton on the
-  sparse block-banded system (``information_iters`` linearisations).  A direction a frame's mask shows
+  sparse block-banded system (``information_iters`` linearisations; the yaw prior adds
+  ``|(yaw_{i+1} - yaw_i) / (velocity_yaw dt)|^2``).  A direction a frame's mask shows
   stays at that frame's fit; one it does not show is filled in from the neighbours.  The jaw opening
   keeps the median's value (it opens and closes in a few frames).  It needs the information
   (``smooth_table(..., information=...)``; ``surgipose track`` computes it from the masks with
@@ -87,7 +90,10 @@ class SmoothConfig:
     information_scale: float = 1.5    # "information": a frame's H_i weighs this / the video's median fit cost
     accel_position: float = 2.0       # "information": prior std of the shaft origin's acceleration (m/s^2)
     accel_rotation: float = 16.0      # "information": ... of the shaft's angular acceleration (rad/s^2)
-    accel_joints: float = 31.0        # "information": ... of the joints' (wrist pitch, jaws) acceleration (rad/s^2)
+    accel_joints: float = 45.0        # "information": ... of the joints' (wrist pitch, jaws) acceleration (rad/s^2)
+    velocity_yaw: float | None = 5.0  # "information": prior std of the wrist yaw's velocity (rad/s; None: no such
+                                      # prior): a yaw no frame shows comes to rest instead of running on at its
+                                      # last speed
     information_iters: int = 3        # "information": Gauss-Newton linearisations
 
     def __post_init__(self):
@@ -100,7 +106,9 @@ class SmoothConfig:
             raise ValueError(f"unknown smoothing method '{self.method}' ({' | '.join(METHODS)})")
         if self.degree < 0:
             raise ValueError(f"smoothing polynomial degree must be >= 0 (got {self.degree})")
-        for name in ("information_scale", "accel_position", "accel_rotation", "accel_joints"):
+        for name in ("information_scale", "accel_position", "accel_rotation", "accel_joints", "velocity_yaw"):
+            if name == "velocity_yaw" and self.velocity_yaw is None:
+                continue
             if not getattr(self, name) > 0:
                 raise ValueError(f"smoothing {name} must be > 0 (got {getattr(self, name)})")
 
@@ -345,9 +353,23 @@ def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost)
     pr = (9 * kt[:, :, None, None] + np.arange(9)).repeat(3, axis=2)   # (P, 3, 3, 9) rows
     pc = (9 * kt[:, None, :, None] + np.arange(9)).repeat(3, axis=1)
     pv = np.broadcast_to((ca[:, None] * ca[None, :])[None, :, :, None] * W ** 2, pr.shape)
-    A = sp.csc_matrix((np.concatenate([Hk.ravel(), pv.ravel()]),
-                       (np.concatenate([ii.ravel(), pr.ravel()]), np.concatenate([jj.ravel(), pc.ravel()]))),
-                       shape=(9 * m, 9 * m))
+    # the yaw's first differences, weighted by 1 / (velocity std x dt): yaw = (jaw_1 + jaw_2) / 2, so its
+    # weight is the 9x9 matrix u u^T / (std dt)^2 on the state's jaw components
+    pair = np.array([(i, i + 1) for i in idx if same(i, i + 1) and has[i + 1]] if cfg.velocity_yaw else [],
+                    dtype=int).reshape(-1, 2)
+    u = np.zeros(9)
+    u[7:] = 0.5
+    V = np.outer(u, u) / (cfg.velocity_yaw * dt) ** 2 if cfg.velocity_yaw else np.zeros((9, 9))
+    cv = np.array([-1.0, 1.0])
+    kp = col[pair]                                                      # (Q, 2) unknown blocks
+    shape = (len(pair), 2, 2, 9, 9)
+    vr = np.broadcast_to(9 * kp[:, :, None, None, None] + np.arange(9)[:, None], shape)
+    vc = np.broadcast_to(9 * kp[:, None, :, None, None] + np.arange(9), shape)
+    vv = np.broadcast_to((cv[:, None] * cv[None, :])[None, :, :, None, None] * V, shape)
+    A = sp.csc_matrix((np.concatenate([Hk.ravel(), pv.ravel(), vv.ravel()]),
+                       (np.concatenate([ii.ravel(), pr.ravel(), vr.ravel()]),
+                        np.concatenate([jj.ravel(), pc.ravel(), vc.ravel()]))),
+                      shape=(9 * m, 9 * m))
     T0, q0 = T[idx].copy(), q[idx].copy()
     Tc, qc = T0.copy(), q0.copy()
     for _ in range(max(cfg.information_iters, 1)):
@@ -361,6 +383,9 @@ def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost)
                             qc[n_] - 2 * qc[c_] + qc[a]], axis=1) * W ** 2
         for j, kk in enumerate((a, c_, n_)):
             np.add.at(b, kk, ca[j] * r)
+        rv = (qc[kp[:, 1]] - qc[kp[:, 0]]) @ V[6:, 6:]                      # only the joints carry V
+        np.add.at(b[:, 6:], kp[:, 0], -rv)
+        np.add.at(b[:, 6:], kp[:, 1], rv)
         dx = -spsolve(A, b.ravel()).reshape(m, 9)
         if not np.isfinite(dx).all():       # a system the ridge could not save: the rows stay as they are
             return
