@@ -419,6 +419,65 @@ def test_a_smaller_cost_rise_on_a_noisy_video_searches_and_the_next_frame_decide
         np.testing.assert_allclose(est.q[20], won["state"][1], atol=1e-6)
 
 
+@pytest.mark.parametrize("confirm,favour,adopted", [(2, {21}, None), (2, {21, 22}, 22), (1, {21}, 21)])
+def test_a_deferred_answer_that_jumps_must_win_two_frames_in_a_row(tmp_path, builtin_tool, video, monkeypatch,
+                                                                    confirm, favour, adopted):
+    """A noisy video's deferred search answer that jumps from the track (both jaws +40 deg: the dVRK yaw by
+    more than ``jump_joint_deg``) is kept only once its fit has won ``joint_rise_confirm`` (2) frames in a
+    row; until then the frame keeps the track's fit and the answer's fit is the next frame's second start.
+    The answer's basin (a yaw 20 deg or more above the truth's) is made to cost a tenth on the ``favour``
+    frames: a noise-favoured wrong yaw that wins one frame and loses the next is never taken."""
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, alts = [], {}
+
+    def mask(i):
+        now.append(i)
+        return _tip_blob(ms[i], 4) if i == 20 else ms[i]         # a cost rise at frame 20 runs the search
+
+    def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
+        return (T, q + np.array([0.0, 0.7, 0.7]), 0.0, 1.0) if now[-1] == 20 else None
+
+    lm = trk.refine_lm
+    yaw = lambda q: (q[..., 1] + q[..., 2]) / 2
+
+    def favoured(*a, **k):
+        res = lm(*a, **k)
+        if now[-1] in favour and float(yaw(res.q[0])) > yaw(gt.q[now[-1]]) + 0.35:
+            res.loss = res.loss * 0.1
+        return res
+
+    one = trk._one
+
+    def spy(*a, **k):
+        if k.get("alt") is not None:
+            alts[now[-1]] = k["alt"]
+        return one(*a, **k)
+
+    monkeypatch.setattr(trk, "joint_recheck", recheck)
+    monkeypatch.setattr(trk, "jaw_scan", lambda *a, **k: None)
+    monkeypatch.setattr(trk, "refine_lm", favoured)
+    monkeypatch.setattr(trk, "_one", spy)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_confirm=confirm, read_ahead=0)
+    summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 24), mask, tmp_path / "k.csv", cfg,
+                            initial=(gt.T_camera_shaft[0], gt.q[0]))
+    est = read_csv(tmp_path / "k.csv")
+    off = yaw(est.q) - yaw(gt.q[: len(est)])         # the yaw's error: ~0.7 rad where the answer was taken
+    assert 21 in alts and yaw(alts[21][1]) > yaw(gt.q[20]) + 0.6      # frame 21 starts from the answer too
+    assert (22 in alts) == (confirm == 2)            # held at 21: its fit there is frame 22's second start
+    taken = [i for i in range(20, 24) if off[i] > 0.35]
+    assert (taken[0] if taken else None) == adopted      # (an exact mask may pull it back later)
+    assert summ["second_starts"]["held"] == (1 if confirm == 2 else 0)
+
+
 @pytest.mark.parametrize("grace,expected", [(1, [8]), (0, [7])])
 def test_a_suspect_fit_after_a_one_frame_mask_gap_waits_for_the_next_frame(tmp_path, builtin_tool, video,
                                                                            monkeypatch, grace, expected):

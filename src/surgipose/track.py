@@ -80,6 +80,11 @@ class TrackConfig:
     joint_rise_defer: bool = True      # that frame's fit but a second start of the next frame, kept where it fits that frame
                                        # better (one noisy frame's cost is a weak cue; False: it replaces the fit, as on a
                                        # clean video: on a 300-frame noisy built-in video a wrong jaw then stuck, 0.96 -> 0.49)
+    joint_rise_confirm: int = 2        # ... and where that answer jumps from the track (jump_* below), only after its fit
+                                       # has won this many frames in a row: until then each frame keeps the track's fit and
+                                       # the answer's fit there is the next frame's second start (1: the first win is kept;
+                                       # built-in tissue lift seed 3, 300 noisy frames: a jaw_2 62 deg off won frames 190
+                                       # and 191's masks, 0.70 x and 0.79 x, lost 192's, 1.7 x, and stuck: 0.62 -> 0.97)
     clean_cost: float = 5e-4           # clean video: the recent tracked frames' median cost is under this (exact masks
                                        # cost 3e-5 - 2e-4 through the mesh; a noisy mask's jaw is too weak a cue)
     twin_frames: int = 10              # after a re-initialisation the 180-degree roll twin is tracked beside it
@@ -248,7 +253,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     good = None          # (frame, state) of the last fit that was not suspect
     twin = None          # the 180-degree roll twin followed beside a fresh re-initialisation
     pending = []         # rows held back until that is decided
-    deferred = None      # (frame, state): a noisy video's search answer, the next frame's second start
+    deferred = None      # (frame, state, wins): a noisy video's search answer, the next frame's second start,
+                         # and the frames its fit has won so far (TrackConfig.joint_rise_confirm)
     back = None          # frames since a fresh re-initialisation, fitted again backward (TrackConfig.backfill)
     lost_run = 0         # coarse searches in a row that ended "lost" (TrackConfig.lost_backoff_after)
     search_at = 0        # ... and the first frame the next one may run on
@@ -351,6 +357,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                           and idx - prev_ok <= 1 + cfg.gap_bridge)
                 # a noisy video's search answer at the frame before: this frame's second start
                 answer = deferred[1] if deferred is not None and deferred[0] == idx - 1 and consecutive else None
+                wins = deferred[2] if answer is not None else 0
+                # a jumping answer's win short of joint_rise_confirm: held (its fit is the next frame's start)
+                hold = {} if answer is not None and wins + 1 < cfg.joint_rise_confirm else None
                 usual = max(med, cfg.recent_floor) if recent else None
                 suspect = _suspect(cfg, usual)
                 held = (_held(cfg, med / max(idx - prev_ok, 1))
@@ -371,8 +380,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     alt_gain=cfg.joint_gain if answer is not None else 1.0,
                     views=fv, rise_cost=rise, jaws=(clean or noisy_rise) and cfg.jaw_scan, predict_q=clean,
                     defer=defer, rise_cap=suspect if noisy_rise else None, noisy=med is not None and not clean,
-                    confirm=consecutive and idx in confirm_at)
-                deferred = (idx, defer["state"]) if defer and "state" in defer else None
+                    confirm=consecutive and idx in confirm_at, alt_hold=hold)
+                deferred = ((idx, hold["state"], wins + 1) if hold and "state" in hold
+                            else (idx, defer["state"], 0) if defer and "state" in defer else None)
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
                     # a suspect fit while the priors wait: the held fit from the same start, where it
                     # explains the frame better (the free fit wandered along a near tie)
@@ -505,6 +515,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     confirms = {"run": int(stage.pop("n_confirm", 0)), "kept": int(stage.pop("n_confirm_kept", 0))}
     predictions = {"run": int(stage.pop("n_prediction_fits", 0)), "kept": int(stage.pop("n_prediction_kept", 0))}
     deep = {"run": int(stage.pop("n_deep_fits", 0)), "kept": int(stage.pop("n_deep_kept", 0))}
+    seconds = {"kept": int(stage.pop("n_alt_kept", 0)), "held": int(stage.pop("n_answer_held", 0))}
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
@@ -514,6 +525,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             "confirmations": confirms,     # costly re-initialisations searched again, and the searches kept
             "prediction_fits": predictions,   # "exact" mode: suspect fits fitted again from the plain prediction, and kept
             "deep_fits": deep,             # suspect fits refined further before a coarse search, and those kept
+            "second_starts": seconds,      # second starts' fits kept, and jumping search answers' wins held back
             "lost_unsearched": unsearched,  # frames reported lost without a search (TrackConfig.lost_backoff_after)
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
@@ -601,7 +613,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
          suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None, rise_cost: float | None = None,
          jaws: bool = False, predict_q: bool = False, defer: dict | None = None, rise_cap: float | None = None,
-         alt_gain: float = 1.0, confirm: bool = False, noisy: bool = False):
+         alt_gain: float = 1.0, confirm: bool = False, noisy: bool = False, alt_hold: dict | None = None):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -614,7 +626,9 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ``suspect_ok``: the same for a suspect fit that is not far off (after a short mask gap, whose
     frame has no velocity and an older start); one that does not fit runs the search.
     ``alt``: a second start (T, q) (the last good state before a suspect frame); the lower cost wins
-    (``alt_gain``: the second start's fit must cost under this x the main one's).
+    (``alt_gain``: the second start's fit must cost under this x the main one's; ``alt_hold``: a dict: a
+    winning second start's fit that jumps from the main one (:func:`_jumps`) is put in ``alt_hold["state"]``
+    instead, and the main fit stands).
     ``jump_guard``: ``prev`` is the previous frame's state, so a re-initialisation that jumps far from it
     (``TrackConfig.jump_deg`` ...) and fits worse than a suspect frame is "lost".
     ``views``: this frame's crops (:func:`surgipose.crop.make_views` of ``mask``, no colour), made once by
@@ -708,7 +722,12 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                 except (RefineError, ValueError):         # the main fit stands
                     est2 = None
                 if est2 is not None and (est is None or est2[2] < alt_gain * est[2]):
-                    est, search_out = est2, so2
+                    if alt_hold is not None and est is not None and _jumps(model, est[:2], est2[:2], cfg):
+                        alt_hold["state"] = (est2[0], est2[1])
+                        stage["n_answer_held"] = stage.get("n_answer_held", 0) + 1
+                    else:
+                        est, search_out = est2, so2
+                        stage["n_alt_kept"] = stage.get("n_alt_kept", 0) + 1
             add("optimise", to)
             if est is not None and est[3] >= cfg.min_iou:
                 tracked = ("tracked", *est)
