@@ -1874,3 +1874,22 @@ def test_exact_mode_joint_check_compares_answers_and_track_refined_alike(builtin
     assert ((True, True) in calls and (True, False) in calls) == (not noisy)
     assert all(not d for d, _ in calls) == noisy
     assert np.allclose(res[2], cand) == kept
+
+
+@pytest.mark.slow
+def test_track_cli_a_300_frame_noisy_video_keeps_its_jaws(tmp_path, builtin_tool):
+    """The built-in tool's 300-frame tissue lift, seed 3, noisy masks (``bench_track.py --frames 300
+    --trajectories tissue_lift --seed 3``): a jaw_2 62 deg off fits frames 190 and 191's masks better than
+    the truth and, taken as the track, sticks to the end (61.7 % within 5 mm / 5 deg before
+    ``TrackConfig.joint_rise_confirm``; 97.3 % with it)."""
+    from surgipose.cli import main
+    from surgipose.evaluate import evaluate
+    from surgipose.synth.video import render_video
+    from surgipose.table import read_csv
+
+    paths = render_video(tmp_path / "v", builtin_tool, Camera.pinhole(640, 480, 900.0, name="bench"), "tissue_lift",
+                         n_frames=300, seed=3)
+    assert main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks_noisy"]),
+                 "--out", str(tmp_path / "o"), "--no-overlay", "--smooth", "0"]) == 0
+    r = evaluate(read_csv(tmp_path / "o" / "kinematics.csv"), read_csv(paths["gt"]), builtin_tool)
+    assert r["within_5mm_5deg_fraction"] >= 0.95, r["within_5mm_5deg_fraction"]
