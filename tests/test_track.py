@@ -52,6 +52,22 @@ def _tip_blob(m, radius):
     return m | ((yy - ys[k]) ** 2 + (xx - xs[k]) ** 2 <= radius ** 2)
 
 
+def _patch_search(monkeypatch, trk, now, alts, recheck, scan=lambda *a, **k: None, gain=False):
+    """The tracker's wrist / jaw search replaced by ``recheck`` and ``scan``, and each frame's second start
+    (``_one``'s ``alt``, with its ``alt_gain`` where ``gain``) recorded in ``alts`` under the frame being
+    fitted (``now[-1]``: the mask callback appends it)."""
+    one = trk._one
+
+    def spy(*a, **k):
+        if k.get("alt") is not None:
+            alts[now[-1]] = (*k["alt"], k.get("alt_gain", 1.0)) if gain else k["alt"]
+        return one(*a, **k)
+
+    monkeypatch.setattr(trk, "joint_recheck", recheck)
+    monkeypatch.setattr(trk, "jaw_scan", scan)
+    monkeypatch.setattr(trk, "_one", spy)
+
+
 def _assert_information_matches(info, renderer, cam, est, masks, cfg=None):
     """The information the tracker made as it wrote each row equals what tracked_information computes
     from the written table (every valid row; its state read back from the CSV)."""
@@ -277,16 +293,7 @@ def test_a_noisy_videos_scheduled_search_keeps_a_jump_on_strong_evidence_only(
         won["state"] = (T, q + np.array([0.0, jaw_step, 0.0]))
         return (*won["state"], ratio * own["cost"], 1.0)     # ratio x the track's own fit of frame 20
 
-    one = trk._one
-
-    def spy(*a, **k):
-        if k.get("alt") is not None:
-            alts[now[-1]] = k["alt"]
-        return one(*a, **k)
-
-    monkeypatch.setattr(trk, "joint_recheck", recheck)
-    monkeypatch.setattr(trk, "jaw_scan", lambda *a, **k: None)
-    monkeypatch.setattr(trk, "_one", spy)
+    _patch_search(monkeypatch, trk, now, alts, recheck)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
     cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0 if blob == 4 else 10,
                           joint_rise_noisy=1.5 if blob == 4 else 0.0, noisy_jump_gain=gain,
@@ -390,16 +397,7 @@ def test_a_smaller_cost_rise_on_a_noisy_video_searches_and_the_next_frame_decide
         won["state"] = (T, q + np.array([0.0, 0.2, 0.0]))
         return (*won["state"], 0.0, 1.0)          # a "win": cost 0
 
-    one = trk._one
-
-    def spy(*a, **k):
-        if k.get("alt") is not None:
-            alts[now[-1]] = (*k["alt"], k.get("alt_gain", 1.0))
-        return one(*a, **k)
-
-    monkeypatch.setattr(trk, "joint_recheck", recheck)
-    monkeypatch.setattr(trk, "jaw_scan", lambda *a, **k: scans.append(now[-1]) and None)
-    monkeypatch.setattr(trk, "_one", spy)
+    _patch_search(monkeypatch, trk, now, alts, recheck, lambda *a, **k: scans.append(now[-1]) and None, gain=True)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
     cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_noisy=rise, joint_rise_defer=defer,
                           read_ahead=0)      # the mask callback marks the frame being fitted
@@ -454,17 +452,8 @@ def test_a_deferred_answer_that_jumps_must_win_two_frames_in_a_row(tmp_path, bui
             res.loss = res.loss * 0.1
         return res
 
-    one = trk._one
-
-    def spy(*a, **k):
-        if k.get("alt") is not None:
-            alts[now[-1]] = k["alt"]
-        return one(*a, **k)
-
-    monkeypatch.setattr(trk, "joint_recheck", recheck)
-    monkeypatch.setattr(trk, "jaw_scan", lambda *a, **k: None)
+    _patch_search(monkeypatch, trk, now, alts, recheck)
     monkeypatch.setattr(trk, "refine_lm", favoured)
-    monkeypatch.setattr(trk, "_one", spy)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
     cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_confirm=confirm, read_ahead=0)
     summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 24), mask, tmp_path / "k.csv", cfg,
