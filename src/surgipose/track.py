@@ -515,7 +515,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     confirms = {"run": int(stage.pop("n_confirm", 0)), "kept": int(stage.pop("n_confirm_kept", 0))}
     predictions = {"run": int(stage.pop("n_prediction_fits", 0)), "kept": int(stage.pop("n_prediction_kept", 0))}
     deep = {"run": int(stage.pop("n_deep_fits", 0)), "kept": int(stage.pop("n_deep_kept", 0))}
-    seconds = {"kept": int(stage.pop("n_alt_kept", 0)), "held": int(stage.pop("n_answer_held", 0))}
+    second = {"kept": int(stage.pop("n_alt_kept", 0)), "held": int(stage.pop("n_answer_held", 0))}
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
@@ -525,7 +525,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             "confirmations": confirms,     # costly re-initialisations searched again, and the searches kept
             "prediction_fits": predictions,   # "exact" mode: suspect fits fitted again from the plain prediction, and kept
             "deep_fits": deep,             # suspect fits refined further before a coarse search, and those kept
-            "second_starts": seconds,      # second starts' fits kept, and jumping search answers' wins held back
+            "second_starts": second,       # second starts' fits kept, and jumping search answers' wins held back
             "lost_unsearched": unsearched,  # frames reported lost without a search (TrackConfig.lost_backoff_after)
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
