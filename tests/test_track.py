@@ -1868,7 +1868,7 @@ def test_exact_mode_joint_check_compares_answers_and_track_refined_alike(builtin
 @pytest.mark.slow
 def test_track_cli_a_300_frame_noisy_video_keeps_its_jaws(tmp_path, builtin_tool):
     """The built-in tool's 300-frame tissue lift, seed 3, noisy masks (``bench_track.py --frames 300
-    --trajectories tissue_lift --seed 3``): a jaw_2 62 deg off fits frames 190 and 191's masks better than
+    --trajectories tissue_lift --seed 3``): a jaw_2 63 deg off fits frames 190 and 191's masks better than
     the truth and, taken as the track, sticks to the end (61.7 % within 5 mm / 5 deg before
     ``TrackConfig.joint_rise_confirm``; 97.3 % with it)."""
     from surgipose.cli import main

@@ -83,7 +83,7 @@ class TrackConfig:
     joint_rise_confirm: int = 2        # ... and where that answer jumps from the track (jump_* below), only after its fit
                                        # has won this many frames in a row: until then each frame keeps the track's fit and
                                        # the answer's fit there is the next frame's second start (1: the first win is kept;
-                                       # built-in tissue lift seed 3, 300 noisy frames: a jaw_2 62 deg off won frames 190
+                                       # built-in tissue lift seed 3, 300 noisy frames: a jaw_2 63 deg off won frames 190
                                        # and 191's masks, 0.70 x and 0.79 x, lost 192's, 1.7 x, and stuck: 0.62 -> 0.97)
     clean_cost: float = 5e-4           # clean video: the recent tracked frames' median cost is under this (exact masks
                                        # cost 3e-5 - 2e-4 through the mesh; a noisy mask's jaw is too weak a cue)
