@@ -106,9 +106,8 @@ class SmoothConfig:
             raise ValueError(f"unknown smoothing method '{self.method}' ({' | '.join(METHODS)})")
         if self.degree < 0:
             raise ValueError(f"smoothing polynomial degree must be >= 0 (got {self.degree})")
-        for name in ("information_scale", "accel_position", "accel_rotation", "accel_joints", "velocity_yaw"):
-            if name == "velocity_yaw" and self.velocity_yaw is None:
-                continue
+        for name in ("information_scale", "accel_position", "accel_rotation", "accel_joints",
+                     *(("velocity_yaw",) if self.velocity_yaw is not None else ())):
             if not getattr(self, name) > 0:
                 raise ValueError(f"smoothing {name} must be > 0 (got {getattr(self, name)})")
 
@@ -353,19 +352,18 @@ def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost)
     pr = (9 * kt[:, :, None, None] + np.arange(9)).repeat(3, axis=2)   # (P, 3, 3, 9) rows
     pc = (9 * kt[:, None, :, None] + np.arange(9)).repeat(3, axis=1)
     pv = np.broadcast_to((ca[:, None] * ca[None, :])[None, :, :, None] * W ** 2, pr.shape)
-    # the yaw's first differences, weighted by 1 / (velocity std x dt): yaw = (jaw_1 + jaw_2) / 2, so its
-    # weight is the 9x9 matrix u u^T / (std dt)^2 on the state's jaw components
+    # the yaw's first differences, weighted by 1 / (velocity std x dt): yaw = (jaw_1 + jaw_2) / 2, so each
+    # pair of frames weighs w = 1 / (2 std dt)^2 on the 2x2 of their jaw components (state entries 7, 8)
     pair = np.array([(i, i + 1) for i in idx if same(i, i + 1) and has[i + 1]] if cfg.velocity_yaw else [],
                     dtype=int).reshape(-1, 2)
-    u = np.zeros(9)
-    u[7:] = 0.5
-    V = np.outer(u, u) / (cfg.velocity_yaw * dt) ** 2 if cfg.velocity_yaw else np.zeros((9, 9))
+    w = 0.25 / (cfg.velocity_yaw * dt) ** 2 if cfg.velocity_yaw else 0.0
     cv = np.array([-1.0, 1.0])
+    jaw = np.array([7, 8])
     kp = col[pair]                                                      # (Q, 2) unknown blocks
-    shape = (len(pair), 2, 2, 9, 9)
-    vr = np.broadcast_to(9 * kp[:, :, None, None, None] + np.arange(9)[:, None], shape)
-    vc = np.broadcast_to(9 * kp[:, None, :, None, None] + np.arange(9), shape)
-    vv = np.broadcast_to((cv[:, None] * cv[None, :])[None, :, :, None, None] * V, shape)
+    shape = (len(pair), 2, 2, 2, 2)                                     # pair, block a, block b, jaw a, jaw b
+    vr = np.broadcast_to(9 * kp[:, :, None, None, None] + jaw[:, None], shape)
+    vc = np.broadcast_to(9 * kp[:, None, :, None, None] + jaw, shape)
+    vv = np.broadcast_to((cv[:, None] * cv[None, :])[None, :, :, None, None] * w, shape)
     A = sp.csc_matrix((np.concatenate([Hk.ravel(), pv.ravel(), vv.ravel()]),
                        (np.concatenate([ii.ravel(), pr.ravel(), vr.ravel()]),
                         np.concatenate([jj.ravel(), pc.ravel(), vc.ravel()]))),
@@ -383,9 +381,9 @@ def _information(table: KinematicsTable, cfg: SmoothConfig, same, T, q, H, cost)
                             qc[n_] - 2 * qc[c_] + qc[a]], axis=1) * W ** 2
         for j, kk in enumerate((a, c_, n_)):
             np.add.at(b, kk, ca[j] * r)
-        rv = (qc[kp[:, 1]] - qc[kp[:, 0]]) @ V[6:, 6:]                      # only the joints carry V
-        np.add.at(b[:, 6:], kp[:, 0], -rv)
-        np.add.at(b[:, 6:], kp[:, 1], rv)
+        rv = np.repeat(w * (qc[kp[:, 1], 1:] - qc[kp[:, 0], 1:]).sum(1, keepdims=True), 2, axis=1)  # both jaws
+        np.add.at(b[:, 7:], kp[:, 0], -rv)
+        np.add.at(b[:, 7:], kp[:, 1], rv)
         dx = -spsolve(A, b.ravel()).reshape(m, 9)
         if not np.isfinite(dx).all():       # a system the ridge could not save: the rows stay as they are
             return
