@@ -467,6 +467,108 @@ def test_a_deferred_answer_that_jumps_must_win_two_frames_in_a_row(tmp_path, bui
     assert summ["second_starts"]["held"] == (1 if confirm == 2 else 0)
 
 
+@pytest.mark.parametrize("lines", [1, 2])
+def test_a_noisy_videos_search_refines_noisy_jaw_lines_of_the_scan(tmp_path, builtin_tool, video, monkeypatch, lines):
+    """On a noisy video the search refines the best ``TrackConfig.noisy_jaw_lines`` of the jaw scan's lines
+    (2: each jaw's; a jaw hidden behind the other parts can be the second line's).  Here the second line's
+    fit is made to cost nothing: it is the answer where it is refined, and never refined with 1."""
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, alts, scanned, refined = [], {}, {}, []
+
+    def mask(i):
+        now.append(i)
+        return _tip_blob(ms[i], 4) if i == 20 else ms[i]         # a cost rise at frame 20 runs the search
+
+    def scan(renderer, model, camera, m, win, T, q, ccfg, yaw=True):
+        assert not yaw                                # noisy: the two jaws' lines alone
+        scanned["q"] = np.array([q + [0.0, 0.2, 0.0], q + [0.0, 0.0, -0.2]])
+        return scanned["q"]
+
+    lm = trk.refine_lm
+
+    def spy(renderer, model, Ks, obs, T0, q0, lcfg):
+        res = lm(renderer, model, Ks, obs, T0, q0, lcfg)
+        hit = [k for k, ql in enumerate(scanned.get("q", [])) if now[-1] == 20 and np.allclose(q0.numpy(), ql)]
+        refined.extend(hit)
+        if hit == [1]:
+            res.loss = res.loss * 0.0
+        return res
+
+    _patch_search(monkeypatch, trk, now, alts, lambda *a, **k: None, scan)
+    monkeypatch.setattr(trk, "refine_lm", spy)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_defer=False, noisy_jaw_lines=lines,
+                          read_ahead=0)
+    summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 22), mask, tmp_path / "k.csv", cfg,
+                            initial=(gt.T_camera_shaft[0], gt.q[0]))
+    assert sorted(refined) == list(range(lines)) and summ["joint_checks"]["run"] == 1
+    loss = read_csv(tmp_path / "k.csv").extras["loss"][20]
+    assert (loss == 0.0) == (lines == 2)          # the second line's fit is frame 20's where it was refined
+
+
+def test_track_rejects_a_negative_noisy_jaw_lines(tmp_path, builtin_tool, video):
+    import surgipose.track as trk
+
+    cam, paths = video
+    with pytest.raises(ValueError, match="noisy_jaw_lines"):
+        trk.track_frames(None, builtin_tool, cam, [], lambda i: None, tmp_path / "k.csv",
+                         trk.TrackConfig(noisy_jaw_lines=-1))
+
+
+@pytest.mark.parametrize("favour", ["held", "moved"])
+def test_a_deferred_answer_is_fitted_from_its_state_and_moved_with_the_track(tmp_path, builtin_tool, video,
+                                                                             monkeypatch, favour):
+    """The next frame fits a deferred search answer twice: from the answer's own state and from it moved by
+    the track's constant-velocity step (as the track's own start is); the lower cost of the two is the
+    second start's fit.  Here each of them in turn is made to cost nothing, and that fit must be kept."""
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, alts, starts = [], {}, []
+
+    def mask(i):
+        now.append(i)
+        return _tip_blob(ms[i], 4) if i == 20 else ms[i]         # a cost rise at frame 20 runs the search
+
+    def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
+        return (T, q + np.array([0.0, 0.3, 0.3]), 0.0, 1.0) if now[-1] == 20 else None
+
+    lm = trk.refine_lm
+
+    def spy(renderer, model, Ks, obs, T0, q0, lcfg):
+        res = lm(renderer, model, Ks, obs, T0, q0, lcfg)
+        if now[-1] == 21 and 21 in alts and np.allclose(q0.numpy(), alts[21][1]):
+            moved = not np.allclose(T0.numpy()[:3, 3], alts[21][0][:3, 3])
+            starts.append(moved)
+            if moved == (favour == "moved"):
+                res.loss = res.loss * 0.0
+        return res
+
+    _patch_search(monkeypatch, trk, now, alts, recheck)
+    monkeypatch.setattr(trk, "refine_lm", spy)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise_confirm=1, read_ahead=0)
+    trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 23), mask, tmp_path / "k.csv", cfg,
+                     initial=(gt.T_camera_shaft[0], gt.q[0]))
+    assert sorted(starts) == [False, True]            # both starts fitted at frame 21
+    est = read_csv(tmp_path / "k.csv")
+    assert est.extras["loss"][21] == 0.0              # and the cheaper one kept
+
+
 @pytest.mark.parametrize("grace,expected", [(1, [8]), (0, [7])])
 def test_a_suspect_fit_after_a_one_frame_mask_gap_waits_for_the_next_frame(tmp_path, builtin_tool, video,
                                                                            monkeypatch, grace, expected):

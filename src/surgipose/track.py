@@ -133,6 +133,12 @@ class TrackConfig:
                                        # velocity prediction over the gap (and, "exact" mode, the search state), not
                                        # from the last state unmoved (0: never; the 1200-frame dvrk_model video: 3 of
                                        # its 12 coarse searches followed a one-frame gap, whose unmoved start fit badly)
+    noisy_jaw_lines: int = 1           # noisy video: the wrist / jaw search refines the best of this many of the jaw
+                                       # scan's lines (each jaw alone), best first (2: both jaws'; a clean video: all).
+                                       # 2 gained on the 1200-frame noisy dvrk_model videos (seed 3 69.9 -> 72.2 %
+                                       # within, seed 5 86.1 -> 86.3 %) and lost on two of the 64 noisy 60-frame bench
+                                       # rows (dvrk_model random seed 6 0.77 -> 0.72, built-in random seed 2 ADE
+                                       # 1.46 -> 1.79 mm); 0: no line refined
     joint_iters: int = 10              # "exact" mode, clean video: the wrist / jaw search's answers are refined this
                                        # many mesh LM iterations (to deep_tol), and so is the tracked fit they are
                                        # compared with (0: the frame's own exact_lm): a jaw that was stuck needs the shaft's pose
@@ -225,6 +231,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             raise ValueError(f"unknown fine_mode '{cfg.fine_mode}' (auto | hybrid | exact)")
         if mode == "exact":
             _check_exact(cfg)            # before the first frame's search, not on the frame after it
+    if cfg.noisy_jaw_lines < 0:
+        raise ValueError(f"noisy_jaw_lines must be >= 0 (got {cfg.noisy_jaw_lines})")
     out_csv = Path(out_csv)
     done, prev = set(), initial   # initial: optional (T_camera_shaft, q) to warm-start the first frame
     if resume and out_csv.is_file():
@@ -377,7 +385,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                                 and not was_suspect),
                     alt=(answer if answer is not None else
                          good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None),
-                    alt_gain=cfg.joint_gain if answer is not None else 1.0,
+                    alt_gain=cfg.joint_gain if answer is not None else 1.0, alt_moves=answer is not None,
                     views=fv, rise_cost=rise, jaws=(clean or noisy_rise) and cfg.jaw_scan, predict_q=clean,
                     defer=defer, rise_cap=suspect if noisy_rise else None, noisy=med is not None and not clean,
                     confirm=consecutive and idx in confirm_at, alt_hold=hold)
@@ -613,7 +621,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
          usual_cost: float | None = None, no_coarse: bool = False, glitch_ok: bool = False,
          suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None, rise_cost: float | None = None,
          jaws: bool = False, predict_q: bool = False, defer: dict | None = None, rise_cap: float | None = None,
-         alt_gain: float = 1.0, confirm: bool = False, noisy: bool = False, alt_hold: dict | None = None):
+         alt_gain: float = 1.0, confirm: bool = False, noisy: bool = False, alt_hold: dict | None = None,
+         alt_moves: bool = False):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -628,7 +637,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ``alt``: a second start (T, q) (the last good state before a suspect frame); the lower cost wins
     (``alt_gain``: the second start's fit must cost under this x the main one's; ``alt_hold``: a dict: a
     winning second start's fit that jumps from the main one (:func:`_jumps`) is put in ``alt_hold["state"]``
-    instead, and the main fit stands).
+    instead, and the main fit stands; ``alt_moves``: ``alt`` is a state of the previous frame, also fitted
+    moved by the same motion prediction as ``prev``, the lower cost of the two taken).
     ``jump_guard``: ``prev`` is the previous frame's state, so a re-initialisation that jumps far from it
     (``TrackConfig.jump_deg`` ...) and fits worse than a suspect frame is "lost".
     ``views``: this frame's crops (:func:`surgipose.crop.make_views` of ``mask``, no colour), made once by
@@ -721,6 +731,17 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     est2, so2 = fit(alt, np.zeros(3), None)
                 except (RefineError, ValueError):         # the main fit stands
                     est2 = None
+                if alt_moves:
+                    # a search's answer at the frame before: also from it moved as the track's start is (its
+                    # constant-velocity step), the lower cost of the two (the moved start alone: the 1200-frame
+                    # noisy dvrk_model video, seed 3, 66.5 -> 69.8 % within, but the 60-frame noisy tissue
+                    # lift, seed 5, 36.7 -> 26.7 %; both starts: 36.7 % there)
+                    try:
+                        e3 = fit(alt, step, None, qstep)
+                    except (RefineError, ValueError):
+                        e3 = (None, None)
+                    if e3[0] is not None and (est2 is None or e3[0][2] < est2[2]):
+                        est2, so2 = e3
                 if est2 is not None and (est is None or est2[2] < alt_gain * est[2]):
                     if alt_hold is not None and est is not None and _jumps(model, est[:2], est2[:2], cfg):
                         alt_hold["state"] = (est2[0], est2[1])
@@ -738,8 +759,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                     tj = time.perf_counter()
                     exact = mode == "exact"
                     # on a clean video the search's answers are refined deeper and the jaws' yaw is scanned too;
-                    # on a noisy one, as a frame is, and the best jaw line alone (a jaw's cost is a weak cue
-                    # there: both measured 0.778 -> 0.771 within on dvrk_model's noisy rows, bench seeds 1-8)
+                    # on a noisy one, as a frame is, and the best noisy_jaw_lines jaw lines alone (a jaw's cost
+                    # is a weak cue there)
                     deep = exact and cfg.joint_iters > 0 and not noisy
                     jcfg = (replace(cfg, exact_lm=replace(cfg.exact_lm, max_iters=cfg.joint_iters, tol=cfg.deep_tol))
                             if deep else cfg)
@@ -751,7 +772,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                         qs = jaw_scan(fine if exact else renderer, model, camera, mask, wins[-1], tracked[1],
                                       tracked[2], cfg.coarse, yaw=not noisy)
                         # each line's best refined as the answers are ("exact": the mesh LM alone); the lowest cost
-                        for qj in ([] if qs is None else qs[:1] if noisy else qs):
+                        for qj in ([] if qs is None else qs[:cfg.noisy_jaw_lines] if noisy else qs):
                             b2 = (_finish(fine, model, views, tracked[1], qj, 0, jcfg, mode) if exact
                                   else fit((tracked[1], qj), np.zeros(3), None)[0])
                             if b2 is not None and (b is None or b2[2] < b[2]):
