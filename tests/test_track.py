@@ -68,6 +68,23 @@ def _patch_search(monkeypatch, trk, now, alts, recheck, scan=lambda *a, **k: Non
     monkeypatch.setattr(trk, "_one", spy)
 
 
+def _blob_at_20(ms, now):
+    """The mask callback of the search tests: records the frame being fitted in ``now``; frame 20's mask
+    gains a 4-px blob at the tip (a cost rise there runs the wrist / jaw search)."""
+    def mask(i):
+        now.append(i)
+        return _tip_blob(ms[i], 4) if i == 20 else ms[i]
+    return mask
+
+
+def _answer_at_20(now, dq):
+    """A wrist / jaw search (``joint_recheck``'s signature) whose answer at frame 20 is the track's state with
+    its joints moved by ``dq``, at cost 0 (a win); no answer elsewhere."""
+    def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
+        return (T, q + np.asarray(dq, float), 0.0, 1.0) if now[-1] == 20 else None
+    return recheck
+
+
 def _assert_information_matches(info, renderer, cam, est, masks, cfg=None):
     """The information the tracker made as it wrote each row equals what tracked_information computes
     from the written table (every valid row; its state read back from the CSV)."""
@@ -436,12 +453,8 @@ def test_a_deferred_answer_that_jumps_must_win_two_frames_in_a_row(tmp_path, bui
     gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
     now, alts = [], {}
 
-    def mask(i):
-        now.append(i)
-        return _tip_blob(ms[i], 4) if i == 20 else ms[i]         # a cost rise at frame 20 runs the search
-
-    def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
-        return (T, q + np.array([0.0, 0.7, 0.7]), 0.0, 1.0) if now[-1] == 20 else None
+    mask = _blob_at_20(ms, now)
+    recheck = _answer_at_20(now, [0.0, 0.7, 0.7])
 
     lm = trk.refine_lm
     yaw = lambda q: (q[..., 1] + q[..., 2]) / 2
@@ -483,9 +496,7 @@ def test_a_noisy_videos_search_refines_noisy_jaw_lines_of_the_scan(tmp_path, bui
     gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
     now, alts, scanned, refined = [], {}, {}, []
 
-    def mask(i):
-        now.append(i)
-        return _tip_blob(ms[i], 4) if i == 20 else ms[i]         # a cost rise at frame 20 runs the search
+    mask = _blob_at_20(ms, now)
 
     def scan(renderer, model, camera, m, win, T, q, ccfg, yaw=True):
         assert not yaw                                # noisy: the two jaws' lines alone
@@ -540,12 +551,8 @@ def test_a_deferred_answer_is_fitted_from_its_state_and_moved_with_the_track(tmp
     gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
     now, alts, starts = [], {}, []
 
-    def mask(i):
-        now.append(i)
-        return _tip_blob(ms[i], 4) if i == 20 else ms[i]         # a cost rise at frame 20 runs the search
-
-    def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
-        return (T, q + np.array([0.0, 0.3, 0.3]), 0.0, 1.0) if now[-1] == 20 else None
+    mask = _blob_at_20(ms, now)
+    recheck = _answer_at_20(now, [0.0, 0.3, 0.3])
 
     lm = trk.refine_lm
 
