@@ -727,21 +727,18 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
             if alt is not None and cfg.method == "lm":
                 # the frame before was suspect: also start from the last good state before it, which a
                 # mask that fooled that fit (a wrong jaw, most often) has not moved
-                try:
-                    est2, so2 = fit(alt, np.zeros(3), None)
-                except (RefineError, ValueError):         # the main fit stands
-                    est2 = None
-                if alt_moves:
-                    # a search's answer at the frame before: also from it moved as the track's start is (its
-                    # constant-velocity step), the lower cost of the two (the moved start alone: the 1200-frame
-                    # noisy dvrk_model video, seed 3, 66.5 -> 69.8 % within, but the 60-frame noisy tissue
-                    # lift, seed 5, 36.7 -> 26.7 %; both starts: 36.7 % there)
+                # (alt_moves: a search's answer at the frame before, also from it moved as the track's start
+                # is, by its constant-velocity step; the lower cost of the two. The moved start alone: the
+                # 1200-frame noisy dvrk_model video, seed 3, 66.5 -> 69.8 % within, but the 60-frame noisy
+                # tissue lift, seed 5, 36.7 -> 26.7 %; both starts: 36.7 % there)
+                est2 = so2 = None
+                for a_step, a_qstep in [(np.zeros(3), None)] + ([(step, qstep)] if alt_moves else []):
                     try:
-                        e3 = fit(alt, step, None, qstep)
-                    except (RefineError, ValueError):
-                        e3 = (None, None)
-                    if e3[0] is not None and (est2 is None or e3[0][2] < est2[2]):
-                        est2, so2 = e3
+                        e2 = fit(alt, a_step, None, a_qstep)
+                    except (RefineError, ValueError):     # (with no second start's fit the main fit stands)
+                        continue
+                    if e2[0] is not None and (est2 is None or e2[0][2] < est2[2]):
+                        est2, so2 = e2
                 if est2 is not None and (est is None or est2[2] < alt_gain * est[2]):
                     if alt_hold is not None and est is not None and _jumps(model, est[:2], est2[:2], cfg):
                         alt_hold["state"] = (est2[0], est2[1])
