@@ -525,13 +525,14 @@ def test_a_noisy_videos_search_refines_noisy_jaw_lines_of_the_scan(tmp_path, bui
     assert (loss == 0.0) == (lines == 2)          # the second line's fit is frame 20's where it was refined
 
 
-def test_track_rejects_a_negative_noisy_jaw_lines(tmp_path, builtin_tool, video):
+@pytest.mark.parametrize("name", ["noisy_jaw_lines", "twin_margin", "twin_max_frames"])
+def test_track_rejects_a_negative_count_or_margin(tmp_path, builtin_tool, video, name):
     import surgipose.track as trk
 
     cam, paths = video
-    with pytest.raises(ValueError, match="noisy_jaw_lines"):
+    with pytest.raises(ValueError, match=name):
         trk.track_frames(None, builtin_tool, cam, [], lambda i: None, tmp_path / "k.csv",
-                         trk.TrackConfig(noisy_jaw_lines=-1))
+                         trk.TrackConfig(**{name: -1}))
 
 
 @pytest.mark.parametrize("favour", ["held", "moved"])
@@ -1507,6 +1508,74 @@ def test_twin_decided_by_silhouette_and_colour_together_where_the_frames_colour_
     assert not decide(ten) and len(calls) == 20
 
 
+def test_a_close_twin_comparison_waits_for_more_frames_where_the_window_can_grow(monkeypatch):
+    """With colour, evidence within +-twin_margin leaves the window undecided (None) where it may still
+    grow (can_wait), and its sign decides where it may not or where the evidence clears the margin."""
+    from dataclasses import replace
+
+    import surgipose.track as trk
+
+    class R:
+        def __init__(self, c, T):
+            self.loss, self.ok = [c], [True]
+            self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
+
+    sil = {1.0: 1.0, 2.0: 1.0}
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: R(sil[float(T[0, 0])], T))
+    col = {1.0: 1.0, 2.0: 1.05}                  # the track's colour 5 % better: +0.049 a frame
+    monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: col[float(T[0, 0])])
+    main, twin = (np.eye(4), np.zeros(3)), (2 * np.eye(4), np.zeros(3))
+    m, img = np.ones((4, 4), bool), np.zeros((4, 4, 3))
+    checks = [(m, (f, None), main, twin, img) for f in range(4)]           # +0.195 in all
+    cfg = trk.TrackConfig(twin_cross=False, twin_margin=0.3)
+    decide = lambda wait, c=cfg: trk._twin_replaces(None, None, None, None, checks, c, {"optimise": 0.0}, True, wait)
+    assert decide(True) is None                  # 0.195 < 0.3: wait
+    assert decide(False) is False                # no more frames to come: the track stays
+    assert decide(True, replace(cfg, twin_margin=0.1)) is False            # clears a smaller margin
+    col[2.0] = 1 / 1.05                          # the twin's colour 5 % better
+    assert decide(True) is None and decide(False) is True
+
+
+def test_an_undecided_twin_window_is_lengthened_and_its_held_rows_replaced_when_decided(tmp_path, builtin_tool,
+                                                                                         video, monkeypatch):
+    """The first frame is forced to the truth's roll twin. The twin comparison after twin_frames rows is
+    made too close to call: both are followed for twin_frames more (summary twin_waits 1); the next,
+    at twin_max_frames, may not wait and replaces every held row.  Evidence past the margin the first
+    time decides at once (here for the track, which then stays the twin)."""
+    import surgipose.track as trk
+    from surgipose.coarse import CoarseResult
+    from surgipose.geometry import rotation_angle
+    from surgipose.joints import roll_twin
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt = read_csv(paths["gt"])
+    Tw, qw = roll_twin(gt.T_camera_shaft[0], gt.q[0])
+    monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: CoarseResult(Tw, qw, 1e-3, 0.95, 1, 0.0, None))
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    ms = MaskSource(paths["masks"])
+    roll = lambda est, i: np.degrees(rotation_angle(est.T_camera_shaft[i][:3, :3], gt.T_camera_shaft[i][:3, :3]))
+    for answers, waits in (([0.1, -1.0], 1), ([0.5], 0)):
+        seen, it = [], iter(answers)
+        monkeypatch.setattr(trk, "_twin_evidence", lambda ren, fine, model, camera, checks, cfg, stage, colour, margin:
+                            seen.append((len(checks), margin, colour)) or (next(it), np.ones((len(checks), 2))))
+        cfg = trk.TrackConfig(twin_frames=4, twin_max_frames=8, twin_margin=0.3, twin_check_frames=20,
+                              twin_usual_factor=1e9)
+        out = tmp_path / f"k{waits}.csv"
+        s = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 10), lambda i: ms[i], out, cfg)
+        est = read_csv(out)
+        assert list(est.frame) == list(range(10)) and s["twin_waits"] == waits
+        if waits:                                # compared at 4 rows (may wait), then at 8 (may not)
+            assert seen == [(4, 0.3, True), (8, 0.0, True)]
+            assert max(roll(est, i) for i in range(10)) < 10.0      # every held row replaced
+        else:
+            assert seen == [(4, 0.3, True)] and roll(est, 0) > 150.0
+
+
 def test_twin_decision_compares_roll_families_each_at_its_best_state(monkeypatch):
     """Each side of the twin decision is its converged state or the roll twin of the other side's
     converged state refined, whichever fits the better: a track that settled in a worse local minimum
@@ -1537,9 +1606,9 @@ def test_twin_decision_compares_roll_families_each_at_its_best_state(monkeypatch
     m, img = np.ones((4, 4), bool), np.zeros((4, 4, 3))
     checks = [(m, (f, None), (main, np.zeros(3)), (twin, np.zeros(3)), img) for f in range(3)]
     decide = lambda c: trk._twin_replaces(None, None, None, None, checks, c, {"optimise": 0.0}, True)
-    assert decide(trk.TrackConfig(twin_cross=False))           # 1.0 < 1.3: the twin replaces the track
+    assert decide(trk.TrackConfig(twin_cross=False))   # 1.0 < 1.3: the twin replaces the track
     starts.clear()
-    assert not decide(trk.TrackConfig())                       # families: 0.9 (track's roll) < 1.0: it stays
+    assert not decide(trk.TrackConfig())        # families: 0.9 (track's roll) < 1.0: it stays
     assert starts[:4] == [key(main), key(twin), key(flip(twin)), key(flip(main))]
     basin[key(flip(twin))] = (1.2, flip(twin))                 # no better basin of the track's roll: replaced
     assert decide(trk.TrackConfig())

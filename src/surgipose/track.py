@@ -106,6 +106,8 @@ class TrackConfig:
                                        # parts, which a noisy mask's silhouette cannot show; see _twin_replaces)
     twin_rgb_size: int = 256           # ... the distal crop that compares the colour, px
     twin_evidence_clip: float = 0.1    # ... each frame's log ratio (per cue) clipped to +- this
+    twin_margin: float = 0.3           # ... a colour comparison's evidence within +- this waits: both followed
+    twin_max_frames: int = 30          # ... twin_frames more, up to this many frames (then its sign decides)
     twin_cross: bool = True            # ... each side's best of its own converged state and the roll twin of the other
                                        # side's (each start can settle in a worse local minimum of its own roll)
     twin_tie: float = 1.15             # a re-initialisation's 180-degree roll twin nearer the last state is
@@ -231,8 +233,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             raise ValueError(f"unknown fine_mode '{cfg.fine_mode}' (auto | hybrid | exact)")
         if mode == "exact":
             _check_exact(cfg)            # before the first frame's search, not on the frame after it
-    if cfg.noisy_jaw_lines < 0:
-        raise ValueError(f"noisy_jaw_lines must be >= 0 (got {cfg.noisy_jaw_lines})")
+    for name in ("noisy_jaw_lines", "twin_margin", "twin_max_frames"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"{name} must be >= 0 (got {getattr(cfg, name)})")
     out_csv = Path(out_csv)
     done, prev = set(), initial   # initial: optional (T_camera_shaft, q) to warm-start the first frame
     if resume and out_csv.is_file():
@@ -491,16 +494,22 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             ms = 1e3 * (time.perf_counter() - t0)
             row.update(status=status, loss=loss, iou=iou, iterations=nit, ms=ms)
             pending.append(row)
-            if twin is not None and len(twin["rows"]) >= cfg.twin_frames:
+            if twin is not None and len(twin["rows"]) >= twin.get("until", cfg.twin_frames):
                 usual = twin["usual"]
                 well = _twin_tracks_well(twin["cost"], twin["main"], usual, len(twin["rows"]), cfg)
-                if well and _twin_replaces(renderer, fine, model, camera,
-                                           _twin_checks(pending, twin["rows"], m, fv, prev, twin["prev"], cfg, rgb),
-                                           cfg, stage, twin["cost"] < cfg.twin_gain * twin["main"]):
-                    for k, tw in twin["rows"]:
-                        _replace_row(model, pending[k], *tw[1:5])
-                    prev, vel, search = twin["prev"], twin["vel"], twin["search"]
-                twin = None
+                verdict = well and _twin_replaces(renderer, fine, model, camera,
+                                                  _twin_checks(pending, twin["rows"], m, fv, prev, twin["prev"], cfg, rgb),
+                                                  cfg, stage, twin["cost"] < cfg.twin_gain * twin["main"],
+                                                  len(twin["rows"]) + cfg.twin_frames <= cfg.twin_max_frames)
+                if verdict is None:              # too close to call: both followed for twin_frames more
+                    twin["until"] = len(twin["rows"]) + cfg.twin_frames
+                    stage["n_twin_waits"] = stage.get("n_twin_waits", 0) + 1
+                else:
+                    if verdict:
+                        for k, tw in twin["rows"]:
+                            _replace_row(model, pending[k], *tw[1:5])
+                        prev, vel, search = twin["prev"], twin["vel"], twin["search"]
+                    twin = None
             if twin is None and back is not None and len(back) > cfg.backfill and back[-1][1] == prev_ok:
                 fit_back(back, prev, vel)
                 back = None
@@ -520,6 +529,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     checks = {"run": int(stage.pop("n_joint_checks", 0)), "kept": int(stage.pop("n_joint_kept", 0))}
     backfilled = int(stage.pop("n_backfilled", 0))
     colour_checks = int(stage.pop("n_twin_colour", 0))
+    twin_waits = int(stage.pop("n_twin_waits", 0))
     confirms = {"run": int(stage.pop("n_confirm", 0)), "kept": int(stage.pop("n_confirm_kept", 0))}
     predictions = {"run": int(stage.pop("n_prediction_fits", 0)), "kept": int(stage.pop("n_prediction_kept", 0))}
     deep = {"run": int(stage.pop("n_deep_fits", 0)), "kept": int(stage.pop("n_deep_kept", 0))}
@@ -529,7 +539,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
             "joint_checks": checks,        # wrist / jaw re-checks run, and how many replaced the track
             "backfilled_rows": backfilled,  # rows after re-initialisations replaced by the backward fit
-            "twin_colour_checks": colour_checks,   # roll-twin windows decided with the frames' colour
+            "twin_colour_checks": colour_checks,   # roll-twin comparisons made with the frames' colour
+            "twin_waits": twin_waits,      # roll-twin windows lengthened, their evidence under TrackConfig.twin_margin
             "confirmations": confirms,     # costly re-initialisations searched again, and the searches kept
             "prediction_fits": predictions,   # "exact" mode: suspect fits fitted again from the plain prediction, and kept
             "deep_fits": deep,             # suspect fits refined further before a coarse search, and those kept
@@ -990,7 +1001,8 @@ def _twin_checks(pending, rows, mask, views, main, twin, cfg: TrackConfig, rgb=N
     return out + [(mask, views, main, twin, rgb)]
 
 
-def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stage, tracked_better: bool) -> bool:
+def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stage, tracked_better: bool,
+                   can_wait: bool = False) -> bool | None:
     """Whether the roll twin replaces the track at the end of its window.  Both are refined to
     convergence (``cfg.twin_polish_iters`` LM iterations) on the frames ``checks`` ((mask, views or
     None, main state, twin state, colour or None) each, see :func:`_twin_checks`).
@@ -1018,13 +1030,33 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     (``tracked_better``) and, converged, it still fits them better in sum: the tracked costs come from
     a few LM iterations per frame, so they also measure how far each track lags the motion (with exact
     masks a lagging track in the right basin summed 30 % more than its twin, dvrk replay), and on one
-    frame alone the renderer's model error can favour the twin."""
+    frame alone the renderer's model error can favour the twin.
+
+    ``can_wait`` (the window may still grow: ``cfg.twin_max_frames``): a colour comparison whose evidence
+    lies within +-``cfg.twin_margin`` returns None, and the tracker follows both for ``cfg.twin_frames``
+    more frames before comparing again over the longer window.  A fresh start on a closed, straight
+    wrist casts nearly the same silhouette and shading as its twin; the frames after it, as the jaws
+    open, tell them apart (dvrk_model needle pickup seed 5, noisy masks: -0.05 over the first 10 frames,
+    where the twin was taken and the whole video came out its twin, within 0.00; -0.06 over 20, +0.64
+    over 30: the track kept, 0.85)."""
     checks = [c for c in checks if c[2] is not None and (c[0] is not None or c[1] is not None)]
     colour = (cfg.twin_rgb and bool(checks) and all(c[0] is not None and c[4] is not None for c in checks))
     if cfg.twin_polish_iters <= 0 or not checks:
         return tracked_better
     if not (tracked_better or colour):
         return False
+    margin = cfg.twin_margin if can_wait else 0.0
+    evidence, sil = _twin_evidence(renderer, fine, model, camera, checks, cfg, stage, colour, margin)
+    if evidence is not None:
+        return None if abs(evidence) < margin else evidence < 0.0
+    return tracked_better and sil[:, 0].sum() > sil[:, 1].sum()
+
+
+def _twin_evidence(renderer, fine, model, camera, checks, cfg: TrackConfig, stage, colour: bool, margin: float = 0.0):
+    """The comparison of :func:`_twin_replaces` -> (the summed clipped log ratios (twin / track) of the
+    silhouette costs and colour errors, or None without colour; per check frame the converged
+    (track, twin) silhouette costs, array).  The frames are compared in turn until those left cannot
+    move the sum across 0 or across +-``margin``."""
     t0 = time.perf_counter()
     lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4, w_prior_rot=0.0)
     ren = fine if fine is not None else renderer
@@ -1051,17 +1083,13 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
                 colour = False             # a fit or a colour error failed: the silhouette rule decides
                 continue
             evidence += float(np.clip(np.log(c[1] / c[0]), -k, k) + np.clip(np.log(e[1] / e[0]), -k, k))
-            if abs(evidence) > 2 * k * (len(checks) - n - 1):
-                break                      # the frames left (each within +-2 clip) cannot change its sign
-    sil = np.array(sil)
-    decided = None
+            left = 2 * k * (len(checks) - n - 1)     # the most the frames left can move it (each +-2 clips)
+            if abs(evidence) > left + margin or abs(evidence) + left < margin:
+                break
     if colour:
-        decided = evidence < 0.0
         stage["n_twin_colour"] = stage.get("n_twin_colour", 0) + 1
     stage["optimise"] += time.perf_counter() - t0
-    if decided is not None:
-        return decided
-    return tracked_better and sil[:, 0].sum() > sil[:, 1].sum()
+    return (evidence if colour else None), np.array(sil)
 
 
 def _converged(renderer, model, views, S, lm):
