@@ -1315,29 +1315,45 @@ def test_track_with_the_exact_mesh_both_modes(tmp_path, builtin_tool, video, mod
                      TrackConfig(fine_mode="bogus"), fine=fine)
 
 
-def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tmp_path, builtin_tool, video,
-                                                                               monkeypatch):
-    """The coarse estimate of the first frame is forced to the truth's 180-degree roll twin (a near
-    twin silhouette); following both for twin_frames frames, the truth's track costs less and its
-    states replace the held-back rows."""
+class _Fit:
+    """A stand-in for refine_lm's result: cost ``c`` at the state ``T`` (joints zero)."""
+
+    def __init__(self, c, T):
+        self.loss, self.ok = [c], [True]
+        self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
+
+
+def _twin_first(builtin_tool, video, monkeypatch):
+    """The first frame's coarse answer forced to the truth's 180-degree roll twin -> (track module,
+    camera, paths, truth table, search renderer, masks, roll(est, i): the roll error of row i, deg)."""
     import surgipose.track as trk
     from surgipose.coarse import CoarseResult
-    from surgipose.joints import roll_twin
     from surgipose.geometry import rotation_angle
+    from surgipose.joints import roll_twin
     from surgipose.masks import MaskSource
     from surgipose.render.fit import get_primitives
     from surgipose.render.primitives import PrimitiveRenderer
     from surgipose.table import read_csv
-    from surgipose.videoread import iter_frames
 
     cam, paths = video
     gt = read_csv(paths["gt"])
     Tw, qw = roll_twin(gt.T_camera_shaft[0], gt.q[0])
     monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: CoarseResult(Tw, qw, 1e-3, 0.95, 1, 0.0, None))
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    ms = MaskSource(paths["masks"])
-    cfg = trk.TrackConfig(twin_frames=6)
     roll = lambda est, i: np.degrees(rotation_angle(est.T_camera_shaft[i][:3, :3], gt.T_camera_shaft[i][:3, :3]))
+    return trk, cam, paths, gt, r, MaskSource(paths["masks"]), roll
+
+
+def test_twin_tracked_beside_a_reinitialisation_replaces_a_wrong_first_answer(tmp_path, builtin_tool, video,
+                                                                               monkeypatch):
+    """The coarse estimate of the first frame is forced to the truth's 180-degree roll twin (a near
+    twin silhouette); following both for twin_frames frames, the truth's track costs less and its
+    states replace the held-back rows."""
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    trk, cam, paths, gt, r, ms, roll = _twin_first(builtin_tool, video, monkeypatch)
+    cfg = trk.TrackConfig(twin_frames=6)
     info = {}
     trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 9), lambda i: ms[i], tmp_path / "k.csv", cfg,
                      information=info)
@@ -1424,13 +1440,8 @@ def test_twin_veto_sums_the_converged_costs_over_the_windows_check_frames(monkey
     and with one check frame only the last frame decides, as before."""
     import surgipose.track as trk
 
-    class R:
-        def __init__(self, c, T):
-            self.loss, self.ok = [c], [True]
-            self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
-
     cost = {}                                   # (frame, track) -> converged cost
-    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: R(cost[(Ks, float(T[0, 0]))], T))
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: _Fit(cost[(Ks, float(T[0, 0]))], T))
     main, twin = np.eye(4), 2 * np.eye(4)       # told apart by T[0, 0]
     st = lambda T: (T, np.zeros(3))
     pending = [{"_state": st(main), "_views": (f, None)} for f in range(5)]
@@ -1463,13 +1474,8 @@ def test_twin_decided_by_silhouette_and_colour_together_where_the_frames_colour_
     silhouette outweighs a weak colour; without colour (or with twin_rgb off) the silhouette rule stands."""
     import surgipose.track as trk
 
-    class R:
-        def __init__(self, c, T):
-            self.loss, self.ok = [c], [True]
-            self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
-
     sil = {1.0: 1.0, 2.0: 1.02}                  # converged costs per track (told apart by T[0, 0]): a near tie
-    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: R(sil[float(T[0, 0])], T))
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: _Fit(sil[float(T[0, 0])], T))
     col = {}
     monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: col[float(T[0, 0])])
     main, twin = (np.eye(4), np.zeros(3)), (2 * np.eye(4), np.zeros(3))
@@ -1496,14 +1502,14 @@ def test_twin_decided_by_silhouette_and_colour_together_where_the_frames_colour_
     # both cues clearly for the track on every frame (+0.2 each): after 6 of 10 frames the 4 left
     # (at most -0.8) cannot turn the sum, and the window is decided without polishing them
     calls = []
-    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: calls.append(Ks) or R(
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: calls.append(Ks) or _Fit(
         {1.0: 1.0, 2.0: 2.0}[float(T[0, 0])], T))
     monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: float(T[0, 0]))
     ten = [(m, (f, None), main, twin, img) for f in range(10)]
     assert not decide(ten, better=True) and calls == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
     calls.clear()                                # a near tie: every frame is looked at
     monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: 1.0)
-    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: calls.append(Ks) or R(
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: calls.append(Ks) or _Fit(
         {1.0: 1.0, 2.0: 1.01}[float(T[0, 0])], T))
     assert not decide(ten) and len(calls) == 20
 
@@ -1515,13 +1521,8 @@ def test_a_close_twin_comparison_waits_for_more_frames_where_the_window_can_grow
 
     import surgipose.track as trk
 
-    class R:
-        def __init__(self, c, T):
-            self.loss, self.ok = [c], [True]
-            self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
-
     sil = {1.0: 1.0, 2.0: 1.0}
-    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: R(sil[float(T[0, 0])], T))
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: _Fit(sil[float(T[0, 0])], T))
     col = {1.0: 1.0, 2.0: 1.05}                  # the track's colour 5 % better: +0.049 a frame
     monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: col[float(T[0, 0])])
     main, twin = (np.eye(4), np.zeros(3)), (2 * np.eye(4), np.zeros(3))
@@ -1542,23 +1543,10 @@ def test_an_undecided_twin_window_is_lengthened_and_its_held_rows_replaced_when_
     made too close to call: both are followed for twin_frames more (summary twin_waits 1); the next,
     at twin_max_frames, may not wait and replaces every held row.  Evidence past the margin the first
     time decides at once (here for the track, which then stays the twin)."""
-    import surgipose.track as trk
-    from surgipose.coarse import CoarseResult
-    from surgipose.geometry import rotation_angle
-    from surgipose.joints import roll_twin
-    from surgipose.masks import MaskSource
-    from surgipose.render.fit import get_primitives
-    from surgipose.render.primitives import PrimitiveRenderer
     from surgipose.table import read_csv
     from surgipose.videoread import iter_frames
 
-    cam, paths = video
-    gt = read_csv(paths["gt"])
-    Tw, qw = roll_twin(gt.T_camera_shaft[0], gt.q[0])
-    monkeypatch.setattr(trk, "coarse_estimate", lambda *a, **k: CoarseResult(Tw, qw, 1e-3, 0.95, 1, 0.0, None))
-    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
-    ms = MaskSource(paths["masks"])
-    roll = lambda est, i: np.degrees(rotation_angle(est.T_camera_shaft[i][:3, :3], gt.T_camera_shaft[i][:3, :3]))
+    trk, cam, paths, gt, r, ms, roll = _twin_first(builtin_tool, video, monkeypatch)
     for answers, waits in (([0.1, -1.0], 1), ([0.5], 0)):
         seen, it = [], iter(answers)
         monkeypatch.setattr(trk, "_twin_evidence", lambda ren, fine, model, camera, checks, cfg, stage, colour, margin:
@@ -1584,11 +1572,6 @@ def test_twin_decision_compares_roll_families_each_at_its_best_state(monkeypatch
     import surgipose.track as trk
     from surgipose.joints import roll_twin
 
-    class R:
-        def __init__(self, c, T):
-            self.loss, self.ok = [c], [True]
-            self.T_camera_shaft, self.q = torch.as_tensor(T)[None], torch.zeros(1, 3)
-
     # the LM's result per start (told apart by its x and roll): the roll twin of the converged twin
     # lands in a better basin of the track's roll than the track's own start reached
     main, twin = np.eye(4), np.eye(4)
@@ -1599,7 +1582,7 @@ def test_twin_decision_compares_roll_families_each_at_its_best_state(monkeypatch
     basin = {key(main): (1.3, main), key(twin): (1.0, twin), key(flip(twin)): (0.9, flip(twin)),
              key(flip(main)): (1.1, flip(main))}
     starts = []
-    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: starts.append(key(T)) or R(
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: starts.append(key(T)) or _Fit(
         basin[key(T)][0], basin[key(T)][1]))
     col = lambda ren, model, cam, mask, image, T, q, size: 1.0         # the colour ties
     monkeypatch.setattr(trk, "twin_colour_error", col)
