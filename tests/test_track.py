@@ -1537,6 +1537,30 @@ def test_a_close_twin_comparison_waits_for_more_frames_where_the_window_can_grow
     assert decide(True) is None and decide(False) is True
 
 
+def test_a_waiting_windows_second_comparison_reuses_the_rows_it_already_converged(monkeypatch):
+    """With a window's memo, a check frame compared again (the same crops and states) is not refined
+    again, and its terms are the same; a changed state is refined anew."""
+    import surgipose.track as trk
+
+    calls = []
+    monkeypatch.setattr(trk, "refine_lm", lambda ren, model, Ks, obs, T, q, lm: calls.append(Ks) or _Fit(
+        {1.0: 1.0, 2.0: 1.01}[float(T[0, 0])], T))            # a near tie: every frame is compared
+    monkeypatch.setattr(trk, "twin_colour_error", lambda ren, model, cam, mask, image, T, q, size: 1.0)
+    main, twin = (np.eye(4), np.zeros(3)), (2 * np.eye(4), np.zeros(3))
+    m, img = np.ones((4, 4), bool), np.zeros((4, 4, 3))
+    checks = [(m, (f, None), main, twin, img) for f in range(3)]
+    cfg = trk.TrackConfig(twin_cross=False)
+    memo = {}
+    run = lambda ch: trk._twin_evidence(None, None, None, None, ch, cfg, {"optimise": 0.0}, True, 0.0, memo)
+    first = run(checks)
+    assert len(calls) == 6
+    again = run(checks)
+    assert len(calls) == 6 and again[0] == first[0] and (again[1] == first[1]).all()
+    moved = (np.eye(4), np.array([0.1, 0.0, 0.0]))             # the frame's track state is another one
+    run(checks[:2] + [(m, checks[2][1], moved, twin, img)])
+    assert len(calls) == 8
+
+
 def test_an_undecided_twin_window_is_lengthened_and_its_held_rows_replaced_when_decided(tmp_path, builtin_tool,
                                                                                          video, monkeypatch):
     """The first frame is forced to the truth's roll twin. The twin comparison after twin_frames rows is
@@ -1549,7 +1573,7 @@ def test_an_undecided_twin_window_is_lengthened_and_its_held_rows_replaced_when_
     trk, cam, paths, gt, r, ms, roll = _twin_first(builtin_tool, video, monkeypatch)
     for answers, waits in (([0.1, -1.0], 1), ([0.5], 0)):
         seen, it = [], iter(answers)
-        monkeypatch.setattr(trk, "_twin_evidence", lambda ren, fine, model, camera, checks, cfg, stage, colour, margin:
+        monkeypatch.setattr(trk, "_twin_evidence", lambda ren, fine, model, camera, checks, cfg, stage, colour, margin, memo:
                             seen.append((len(checks), margin, colour)) or (next(it), np.ones((len(checks), 2))))
         cfg = trk.TrackConfig(twin_frames=4, twin_max_frames=8, twin_margin=0.3, twin_check_frames=20,
                               twin_usual_factor=1e9)

@@ -484,6 +484,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                         twin["rows"].append((len(pending), ("reinitialised", *first)))
                         twin["cost"], twin["main"] = first[2], loss
                         twin["usual"] = max(float(np.median(recent)), cfg.recent_floor) if recent else None
+                        twin["until"], twin["memo"] = cfg.twin_frames, {}   # decided at this many rows; see _twin_evidence
             if T is None or status == "lost":
                 row.update({c: np.nan for c in ("tx", "ty", "tz", "qx", "qy", "qz", "qw", "wrist_pitch", "wrist_yaw",
                                                 "jaw", "jaw_1", "jaw_2")})
@@ -494,13 +495,14 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             ms = 1e3 * (time.perf_counter() - t0)
             row.update(status=status, loss=loss, iou=iou, iterations=nit, ms=ms)
             pending.append(row)
-            if twin is not None and len(twin["rows"]) >= twin.get("until", cfg.twin_frames):
+            if twin is not None and len(twin["rows"]) >= twin["until"]:
                 usual = twin["usual"]
                 well = _twin_tracks_well(twin["cost"], twin["main"], usual, len(twin["rows"]), cfg)
                 verdict = well and _twin_replaces(renderer, fine, model, camera,
                                                   _twin_checks(pending, twin["rows"], m, fv, prev, twin["prev"], cfg, rgb),
                                                   cfg, stage, twin["cost"] < cfg.twin_gain * twin["main"],
-                                                  len(twin["rows"]) + cfg.twin_frames <= cfg.twin_max_frames)
+                                                  len(twin["rows"]) + cfg.twin_frames <= cfg.twin_max_frames,
+                                                  twin["memo"])
                 if verdict is None:              # too close to call: both followed for twin_frames more
                     twin["until"] = len(twin["rows"]) + cfg.twin_frames
                     stage["n_twin_waits"] = stage.get("n_twin_waits", 0) + 1
@@ -1002,7 +1004,7 @@ def _twin_checks(pending, rows, mask, views, main, twin, cfg: TrackConfig, rgb=N
 
 
 def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stage, tracked_better: bool,
-                   can_wait: bool = False) -> bool | None:
+                   can_wait: bool = False, memo: dict | None = None) -> bool | None:
     """Whether the roll twin replaces the track at the end of its window.  Both are refined to
     convergence (``cfg.twin_polish_iters`` LM iterations) on the frames ``checks`` ((mask, views or
     None, main state, twin state, colour or None) each, see :func:`_twin_checks`).
@@ -1046,17 +1048,19 @@ def _twin_replaces(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     if not (tracked_better or colour):
         return False
     margin = cfg.twin_margin if can_wait else 0.0
-    evidence, sil = _twin_evidence(renderer, fine, model, camera, checks, cfg, stage, colour, margin)
+    evidence, sil = _twin_evidence(renderer, fine, model, camera, checks, cfg, stage, colour, margin, memo)
     if evidence is not None:
         return None if abs(evidence) < margin else evidence < 0.0
     return tracked_better and sil[:, 0].sum() > sil[:, 1].sum()
 
 
-def _twin_evidence(renderer, fine, model, camera, checks, cfg: TrackConfig, stage, colour: bool, margin: float = 0.0):
+def _twin_evidence(renderer, fine, model, camera, checks, cfg: TrackConfig, stage, colour: bool, margin: float = 0.0,
+                   memo: dict | None = None):
     """The comparison of :func:`_twin_replaces` -> (the summed clipped log ratios (twin / track) of the
     silhouette costs and colour errors, or None without colour; per check frame the converged
     (track, twin) silhouette costs, array).  The frames are compared in turn until those left cannot
-    move the sum across 0 or across +-``margin``."""
+    move the sum across 0 or across +-``margin``.  ``memo``: a dict kept over a window's comparisons; a
+    held row compared again (a window that waited) reuses its converged states and colour errors."""
     t0 = time.perf_counter()
     lm = replace(cfg.exact_lm, max_iters=cfg.twin_polish_iters, tol=1e-4, w_prior_rot=0.0)
     ren = fine if fine is not None else renderer
@@ -1064,21 +1068,22 @@ def _twin_evidence(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
     k = cfg.twin_evidence_clip
     sil, evidence = [], 0.0        # per check frame: converged (track, twin) costs; the clipped log ratios' sum
     for n, (mask, views, main, twin, rgb) in enumerate(checks):
-        views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
-        c, st = [np.inf, np.inf], [None, None]
-        for j, S in enumerate((main, twin)):
-            c[j], st[j] = _converged(ren, model, views, S, lm)
-        if cfg.twin_cross and None not in st:
-            # each side also from the roll twin of the other's converged state: the same roll family, and
-            # where one start settled in a local minimum of its own (a yaw 10 deg off) that start can lie
-            # in the better basin; a family is its best state
-            for j, (cx, sx) in enumerate([_converged(ren, model, views, roll_twin(*st[1 - j]), lm) for j in range(2)]):
-                if cx < c[j]:
-                    c[j], st[j] = cx, sx
+        # (a row's crops and both states are the same objects and values in each comparison of a window)
+        key = (None if memo is None or views is None else
+               (id(views),) + tuple(np.asarray(a).tobytes() for a in (*main, *twin)))
+        done = memo.get(key) if key is not None else None
+        if done is None:
+            views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
+            done = {"sil": _converged_family(ren, model, views, main, twin, lm, cfg)}
+            if key is not None:
+                memo[key] = done
+        c, st = done["sil"]
         sil.append(c)
         if colour:
-            e = ([twin_colour_error(cr, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size) for j in range(2)]
-                 if None not in st else [np.inf, np.inf])
+            if "colour" not in done:
+                done["colour"] = ([twin_colour_error(cr, model, camera, mask, image_of(rgb), *st[j], cfg.twin_rgb_size)
+                                   for j in range(2)] if None not in st else [np.inf, np.inf])
+            e = done["colour"]
             if not (np.isfinite(c + e).all() and (np.array(c + e) > 0).all()):
                 colour = False             # a fit or a colour error failed: the silhouette rule decides
                 continue
@@ -1090,6 +1095,22 @@ def _twin_evidence(renderer, fine, model, camera, checks, cfg: TrackConfig, stag
         stage["n_twin_colour"] = stage.get("n_twin_colour", 0) + 1
     stage["optimise"] += time.perf_counter() - t0
     return (evidence if colour else None), np.array(sil)
+
+
+def _converged_family(ren, model, views, main, twin, lm, cfg: TrackConfig):
+    """The track's state ``main`` and the ``twin`` refined to convergence on one frame's crops -> ([cost,
+    cost], [state, state]) (inf, None where a fit fails); with ``cfg.twin_cross`` each side is its roll
+    family's best: its own converged state or the roll twin of the other's converged state, refined."""
+    c, st = [np.inf, np.inf], [None, None]
+    for j, S in enumerate((main, twin)):
+        c[j], st[j] = _converged(ren, model, views, S, lm)
+    if cfg.twin_cross and None not in st:
+        # where one start settled in a local minimum of its own (a yaw 10 deg off) the roll twin of the
+        # other's converged state can lie in the better basin of its roll
+        for j, (cx, sx) in enumerate([_converged(ren, model, views, roll_twin(*st[1 - j]), lm) for j in range(2)]):
+            if cx < c[j]:
+                c[j], st[j] = cx, sx
+    return c, st
 
 
 def _converged(renderer, model, views, S, lm):
