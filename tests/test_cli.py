@@ -18,7 +18,7 @@ def test_building_the_parser_imports_no_heavy_library():
 def test_every_subcommand_is_listed(capsys):
     p = cli.build_parser()
     sub = next(a for a in p._actions if a.dest == "command")
-    assert {"track", "demo", "evaluate", "synth", "segment", "tool-info"} <= set(sub.choices)
+    assert {"track", "demo", "config", "evaluate", "synth", "segment", "tool-info"} <= set(sub.choices)
     assert {"video", "dataset"} <= set(sub.choices["synth"]._subparsers._group_actions[0].choices)
 
 

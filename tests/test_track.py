@@ -224,6 +224,38 @@ def test_track_cli_rejects_an_even_smoothing_window_before_tracking(tmp_path, vi
     assert rc == 2 and len(err) == 1 and "--smooth 4" in err[0] and not (tmp_path / "o").exists()
 
 
+def test_track_cli_options_file(tmp_path, video, capsys):
+    """--config sets tracker options (here: no standard deviations), summary.json lists what differs
+    from the defaults, a resumed run with other options warns, and a bad file stops before any output."""
+    import json
+
+    from surgipose.cli import main
+    from surgipose.table import read_csv
+
+    cam, paths = video
+    (tmp_path / "a.yaml").write_text("report_sd: false\ntwin_margin: 0.2\n")
+    args = ["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
+            "--out", str(tmp_path / "o"), "--no-overlay", "--smooth", "0", "--max-frames", "4"]
+    assert main(args + ["--config", str(tmp_path / "a.yaml")]) == 0
+    summ = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summ["config_changes"] == {"report_sd": False, "twin_margin": 0.2}
+    assert summ["config_file"] == str(tmp_path / "a.yaml")
+    est = read_csv(tmp_path / "o" / "kinematics.csv")
+    assert len(est) == 4 and np.isnan(est.extras["jaw_sd"]).all()      # (the column stays, empty)
+    capsys.readouterr()
+    assert main(args[:-1] + ["6", "--resume"]) == 0      # the defaults now: the warning says so
+    err = capsys.readouterr().err
+    assert "the run before used other tracker options" in err and '"twin_margin": 0.2' in err
+    assert len(read_csv(tmp_path / "o" / "kinematics.csv")) == 6
+    (tmp_path / "b.yaml").write_text("twin_margn: 0.2\n")
+    bad = [str(tmp_path / "o2") if a == str(tmp_path / "o") else a for a in args]
+    bad += ["--config", str(tmp_path / "b.yaml")]
+    assert main(bad) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "b.yaml: unknown key 'twin_margn'" in err[0] and "twin_margin" in err[0]
+    assert not (tmp_path / "o2").exists()
+
+
 def test_overlay_video_and_trajectory_plot(tmp_path, builtin_tool, video):
     from surgipose.overlay import write_overlay, write_trajectory_plot
     from surgipose.render.fit import get_primitives

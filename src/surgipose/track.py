@@ -196,6 +196,21 @@ class TrackConfig:
         max_iters=10, lr_rot=0.006, lr_trans=3e-4, lr_depth=6e-4, lr_joint=0.01, lr_decay=0.85))
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
 
+    def check(self):
+        """ValueError naming the first option out of its range or not one of its choices (``track_frames``
+        checks before the first frame; ``surgipose track --config`` when it reads the file)."""
+        if self.method not in ("lm", "adam"):
+            raise ValueError(f"unknown method '{self.method}' (lm | adam)")
+        if self.fine_mode not in ("auto", "hybrid", "exact"):
+            raise ValueError(f"unknown fine_mode '{self.fine_mode}' (auto | hybrid | exact)")
+        _check_exact(self)
+        for name in ("noisy_jaw_lines", "twin_margin", "twin_max_frames"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (got {getattr(self, name)})")
+        for name in ("crop_size", "full_size", "twin_rgb_size"):
+            if getattr(self, name) < 8:
+                raise ValueError(f"{name} must be >= 8 px (got {getattr(self, name)})")
+
     @property
     def needs_rgb(self) -> bool:
         """Whether any step reads the colour frame (the default fits silhouettes only, so a caller can
@@ -222,6 +237,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     The search renderer (``renderer``) scores hypotheses and, where it is exact enough, gives the
     per-frame LM the wide basin of its soft edges."""
     cfg = cfg or TrackConfig()
+    cfg.check()                          # before the first frame's search, not on the frame after it
     mode = None
     if fine is not None and cfg.method == "lm":
         mode = cfg.fine_mode
@@ -229,13 +245,6 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             from .render.mesh import cached_agreement
 
             mode = "hybrid" if cached_agreement(renderer, fine, model) >= cfg.agreement_min else "exact"
-        if mode not in ("hybrid", "exact"):
-            raise ValueError(f"unknown fine_mode '{cfg.fine_mode}' (auto | hybrid | exact)")
-        if mode == "exact":
-            _check_exact(cfg)            # before the first frame's search, not on the frame after it
-    for name in ("noisy_jaw_lines", "twin_margin", "twin_max_frames"):
-        if getattr(cfg, name) < 0:
-            raise ValueError(f"{name} must be >= 0 (got {getattr(cfg, name)})")
     out_csv = Path(out_csv)
     done, prev = set(), initial   # initial: optional (T_camera_shaft, q) to warm-start the first frame
     if resume and out_csv.is_file():

@@ -57,12 +57,22 @@ def register(sub):
                    help="also write kinematics_smoothed.csv: each frame's state smoothed over the N frames around it "
                         "(odd; default 5; 0: off). kinematics.csv keeps the per-frame estimates")
     p.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=SMOOTH_METHOD, help=SMOOTH_HELP)
+    p.add_argument("--config", metavar="FILE",
+                   help="YAML or JSON file of tracker options (surgipose.track.TrackConfig fields; nested ones such "
+                        "as lm: {max_iters: 4} as nested mappings) over the defaults; `surgipose config` prints "
+                        "them all. The options that differ from the defaults go into summary.json")
     p.set_defaults(func=run_track)
+    c = sub.add_parser("config", help="print the tracker's options (TrackConfig) with their defaults, as the YAML "
+                                      "`surgipose track --config FILE` reads")
+    c.add_argument("--config", metavar="FILE", help="print these options over the defaults instead (checks the file)")
+    c.add_argument("--changed", action="store_true", help="only the options that differ from the defaults")
+    c.set_defaults(func=run_config)
     d = sub.add_parser("demo", help="render a short synthetic video with the built-in tool, track it, print errors")
     d.add_argument("--out", default="surgipose_demo")
     d.add_argument("--frames", type=int, default=30)
     d.add_argument("--trajectory", default="tissue_lift")
     d.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=SMOOTH_METHOD, help=SMOOTH_HELP)
+    d.add_argument("--config", metavar="FILE", help="tracker options, as `surgipose track --config`")
     d.set_defaults(func=run_demo)
 
 
@@ -141,6 +151,7 @@ def run_track(args):
     from ..masks import MaskSource
     from ..smooth import SmoothConfig
     from ..table import read_csv
+    from ..config import differences
     from ..track import TrackConfig, track_frames
     from ..videoread import iter_frames, probe, stereo_half
 
@@ -175,12 +186,15 @@ def run_track(args):
         print(f"warning: {note}", file=sys.stderr)
     # the first mask read now: a folder that needs --mask-id (several ids) stops before any output is written
     masks.mask(next(i for i in masks.frames if info.n_frames <= 0 or i < info.n_frames))
-    cfg = TrackConfig()
+    cfg = track_config(getattr(args, "config", None))      # a bad file stops before anything is read or written
     model, renderer, fine, shaft_note = _shaft_tracker(args, masks, cam, info.n_frames, cfg)
     if shaft_note:
         print(f"warning: {shaft_note}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    changes = differences(cfg, TrackConfig())
+    if getattr(args, "resume", False):
+        _warn_other_options(out / "summary.json", changes)
     n = info.n_frames if info.n_frames > 0 else None
     t0 = time.perf_counter()
     bar = tqdm(total=args.max_frames or n, unit="frame", desc="track")
@@ -200,7 +214,8 @@ def run_track(args):
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
                    refine_renderer=args.refine_renderer, stereo=side,
                    region=list(region) if region else None, shaft_length_m=model.spec.shaft_length,
-                   shaft_length_note=shaft_note,
+                   shaft_length_note=shaft_note, config_file=getattr(args, "config", None),
+                   config_changes=changes,
                    seconds_tracking=time.perf_counter() - t0 - t_info)
     expected = min(n, args.max_frames) if n and args.max_frames else n
     done = len(read_csv(out / "kinematics.csv")) if (out / "kinematics.csv").is_file() else 0
@@ -259,11 +274,57 @@ def run_track(args):
     return 0
 
 
+def _warn_other_options(summary_path: Path, changes: dict):
+    """A resumed run whose options differ from the run before it (its ``summary.json``): a warning (the
+    rows already written keep the earlier options)."""
+    try:
+        before = json.loads(summary_path.read_text()).get("config_changes")
+    except (OSError, ValueError, AttributeError):
+        return                           # no earlier summary (the run before was interrupted) or not ours
+    if before is not None and before != json.loads(json.dumps(changes)):
+        print(f"warning: {summary_path}: the run before used other tracker options ({json.dumps(before)} over the "
+              f"defaults, now {json.dumps(changes)}): the rows it wrote keep them", file=sys.stderr)
+
+
+def track_config(path):
+    """The tracker's options: :class:`surgipose.track.TrackConfig` read from the file ``path`` over its
+    defaults (:func:`surgipose.config.load_config`) and checked (``TrackConfig.check``), or the defaults
+    (``path`` None); a bad file: a one-line error naming it."""
+    from ..config import load_config
+    from ..errors import SurgiposeError
+    from ..track import TrackConfig
+
+    if path is None:
+        return TrackConfig()
+    cfg = load_config(path, TrackConfig())
+    try:
+        cfg.check()
+    except ValueError as e:
+        raise SurgiposeError(f"{path}: {e}") from None
+    return cfg
+
+
+def run_config(args):
+    from ..config import differences, dump_yaml
+    from ..track import TrackConfig
+
+    cfg = track_config(args.config)
+    if args.changed:
+        import yaml
+
+        d = differences(cfg, TrackConfig())
+        sys.stdout.write(yaml.safe_dump(d, sort_keys=False, default_flow_style=None) if d else "{}\n")
+    else:
+        sys.stdout.write(dump_yaml(cfg))
+    return 0
+
+
 def run_demo(args):
     from ..camera import Camera
     from ..synth.video import render_video
     from ..tool import builtin_lnd
 
+    track_config(getattr(args, "config", None))      # a bad options file stops before the video is rendered
     out = Path(args.out)
     model = builtin_lnd()
     print(f"rendering {args.frames} synthetic frames ({args.trajectory}, built-in LND, 640x480, fx=900) ...")
@@ -271,7 +332,8 @@ def run_demo(args):
     run_track(argparse.Namespace(video=str(paths["video"]), camera=str(paths["camera"]), masks=str(paths["masks"]),
                                  tool="builtin", out=str(out / "track"), max_frames=None, resume=False,
                                  no_overlay=False, refine_renderer="mesh", smooth=SMOOTH_FRAMES,
-                                 smooth_method=getattr(args, "smooth_method", SMOOTH_METHOD)))
+                                 smooth_method=getattr(args, "smooth_method", SMOOTH_METHOD),
+                                 config=getattr(args, "config", None)))
     try:
         from ..evaluate import evaluate
         from ..table import read_csv

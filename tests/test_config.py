@@ -1,0 +1,98 @@
+"""Options files: TrackConfig read from YAML / JSON over its defaults, every key and value checked."""
+import json
+
+import pytest
+
+from surgipose.config import apply_mapping, differences, dump_yaml, load_config
+from surgipose.errors import SurgiposeError
+from surgipose.track import TrackConfig
+
+
+def _write(tmp_path, text, name="opts.yaml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_the_printed_defaults_read_back_as_the_defaults(tmp_path):
+    p = _write(tmp_path, dump_yaml(TrackConfig()))
+    cfg = load_config(p, TrackConfig())
+    assert cfg == TrackConfig() and differences(cfg, TrackConfig()) == {}
+    assert "twin_margin: 0.3" in p.read_text() and "\nlm:\n" in p.read_text()
+
+
+def test_a_nested_option_keeps_the_trackers_other_nested_defaults(tmp_path):
+    # TrackConfig's per-frame LM is not LMConfig(): its joint prior and offset prior must survive
+    p = _write(tmp_path, "noisy_jaw_lines: 2\nlm:\n  max_iters: 4\nconfirm_after: [2, 5]\ninformation_offset: null\n")
+    cfg = load_config(p, TrackConfig())
+    d = TrackConfig()
+    assert cfg.noisy_jaw_lines == 2 and cfg.lm.max_iters == 4 and cfg.confirm_after == (2, 5)
+    assert cfg.information_offset is None
+    assert cfg.lm.w_prior_q == d.lm.w_prior_q == 0.01 and cfg.lm.offset_prior == d.lm.offset_prior == 0.1
+    assert cfg.exact_lm == d.exact_lm and cfg.coarse == d.coarse
+    assert isinstance(cfg.confirm_after[0], int)
+    assert differences(cfg, d) == {"information_offset": None, "confirm_after": [2, 5], "noisy_jaw_lines": 2,
+                                   "lm": {"max_iters": 4}}
+
+
+def test_json_and_an_empty_file(tmp_path):
+    p = _write(tmp_path, json.dumps({"twin_margin": 0.2, "refine": {"plateau": [0.01, 3]}}), "o.json")
+    cfg = load_config(p, TrackConfig())
+    assert cfg.twin_margin == 0.2 and cfg.refine.plateau == (0.01, 3) and isinstance(cfg.refine.plateau[1], int)
+    assert load_config(_write(tmp_path, ""), TrackConfig()) == TrackConfig()
+    # an int where a float is asked is the float
+    assert load_config(_write(tmp_path, "twin_margin: 1"), TrackConfig()).twin_margin == 1.0
+
+
+@pytest.mark.parametrize("text, msg", [
+    ("noisy_jaw_line: 2", "unknown key 'noisy_jaw_line' (TrackConfig has no such field; did you mean 'noisy_jaw_lines'?)"),
+    ("lm:\n  max_iter: 2", "lm: unknown key 'max_iter'"),
+    ("lm:\n  max_iters: 2.5", "lm: max_iters: expected int, got 2.5"),
+    ("twin_margin: fast", "twin_margin: expected float, got 'fast'"),
+    ("crop_size: true", "crop_size: expected int, got True"),
+    ("report_sd: 1", "report_sd: expected bool, got 1"),
+    ("twin_margin: null", "twin_margin: expected float, got None"),
+    ("lm: 3", "lm: expected a mapping of LMConfig fields, got 3"),
+    ("confirm_after: 3", "confirm_after: expected a list of numbers, got 3"),
+    ("refine:\n  plateau: [0.01]", "refine: plateau: expected a list of 2 numbers or null, got [0.01]"),
+    ("- 1", "expected a mapping of TrackConfig fields, got [1]"),
+    ("lm: [1", "not a valid YAML file"),
+])
+def test_a_bad_option_names_the_file_and_the_key(tmp_path, text, msg):
+    p = _write(tmp_path, text)
+    with pytest.raises(SurgiposeError) as e:
+        load_config(p, TrackConfig())
+    assert str(e.value).startswith(str(p) + ": ") and msg in str(e.value)
+
+
+def test_a_missing_file_and_a_dataclass_check(tmp_path):
+    with pytest.raises(SurgiposeError, match="cannot read the config file"):
+        load_config(tmp_path / "nope.yaml", TrackConfig())
+    from surgipose.smooth import SmoothConfig
+
+    # a dataclass's own __post_init__ check comes back as a one-line error with the path
+    with pytest.raises(SurgiposeError, match=r"^here: smoothing window must be an odd number"):
+        apply_mapping(SmoothConfig(), {"window": 4}, "here")
+
+
+def test_track_config_check_rejects_what_the_tracker_cannot_use():
+    TrackConfig().check()
+    for bad, msg in [({"fine_mode": "fast"}, "fine_mode"), ({"method": "sgd"}, "method"),
+                     ({"twin_margin": -0.1}, "twin_margin"), ({"exact_prediction": "never"}, "exact_prediction"),
+                     ({"crop_size": 4}, "crop_size")]:
+        with pytest.raises(ValueError, match=msg):
+            TrackConfig(**bad).check()
+
+
+def test_surgipose_config_prints_the_defaults_and_the_changes(tmp_path, capsys):
+    from surgipose.cli import main
+
+    assert main(["config"]) == 0
+    out = capsys.readouterr().out
+    assert load_config(_write(tmp_path, out), TrackConfig()) == TrackConfig()
+    p = _write(tmp_path, "twin_margin: 0.2\nlm: {max_iters: 4}\n", "c.yaml")
+    assert main(["config", "--config", str(p), "--changed"]) == 0
+    assert capsys.readouterr().out == "twin_margin: 0.2\nlm: {max_iters: 4}\n"
+    assert main(["config", "--config", str(_write(tmp_path, "fine_mode: fast", "b.yaml"))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "b.yaml: unknown fine_mode 'fast'" in err[0]
