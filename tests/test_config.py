@@ -90,9 +90,50 @@ def test_surgipose_config_prints_the_defaults_and_the_changes(tmp_path, capsys):
     assert main(["config"]) == 0
     out = capsys.readouterr().out
     assert load_config(_write(tmp_path, out), TrackConfig()) == TrackConfig()
+    lines = out.splitlines()
+    # each field with the source's comments: beside it, and a block above it (LMConfig.jaw_min's)
+    assert any(l.startswith("crop_size: 128 ") and l.endswith("# distal crop (wrist, jaws)") for l in lines)
+    k = lines.index("  jaw_min: 0.0")
+    assert lines[k - 1].startswith("  # ") and "jaw_min" in lines[k - 2] + lines[k - 1]
+    assert lines[lines.index(next(l for l in lines if l.startswith("lm:")))].endswith("# (LMConfig)")
     p = _write(tmp_path, "twin_margin: 0.2\nlm: {max_iters: 4}\n", "c.yaml")
     assert main(["config", "--config", str(p), "--changed"]) == 0
     assert capsys.readouterr().out == "twin_margin: 0.2\nlm: {max_iters: 4}\n"
     assert main(["config", "--config", str(_write(tmp_path, "fine_mode: fast", "b.yaml"))]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "b.yaml: unknown fine_mode 'fast'" in err[0]
+
+
+from dataclasses import dataclass, field  # noqa: E402
+
+
+@dataclass
+class _Inner:
+    a: int = 1                # beside a
+    b: float = 2.0
+
+
+@dataclass
+class _Outer:
+    x: float = 0.5            # x's first line
+                              # x's second line
+    # above y
+    y: tuple = (1, 2)
+    inner: _Inner = field(default_factory=_Inner)
+
+    def method(self):         # not a field
+        return 0
+
+
+def test_field_comments_beside_and_above_and_a_commented_dump_reads_back(tmp_path):
+    from surgipose.config import field_comments
+
+    assert field_comments(_Outer) == {"x": {"above": [], "beside": ["x's first line", "x's second line"]},
+                                      "y": {"above": ["above y"], "beside": []}}
+    assert field_comments(_Inner) == {"a": {"above": [], "beside": ["beside a"]}}
+    text = dump_yaml(_Outer(x=0.25), comments=True)
+    assert text.splitlines()[:3] == ["x: 0.25                             # x's first line",
+                                     "                                    # x's second line", "# above y"]
+    assert "  a: 1" in text and "not a field" not in text
+    got = load_config(_write(tmp_path, text), _Outer())
+    assert got == _Outer(x=0.25) and isinstance(got.y[0], int)

@@ -163,6 +163,72 @@ def load_config(path, default):
     return apply_mapping(default, data, str(path))
 
 
-def dump_yaml(obj) -> str:
-    """A config dataclass instance as the YAML text :func:`load_config` reads back."""
-    return yaml.safe_dump(to_mapping(obj), sort_keys=False, default_flow_style=None)
+def field_comments(cls) -> dict:
+    """The comments the source of the dataclass ``cls`` writes beside each field: the one on the field's
+    line and the comment-only lines under it, up to the next field, and a comment block above it ->
+    {field name: {"above": [line, ...], "beside": [line, ...]}} (fields without one left out; {} where
+    the source cannot be read).  The comments beside the fields run down beside them (a sentence may go
+    on beside the next one), so they are kept as lines, not joined."""
+    import inspect
+    import io
+    import tokenize
+
+    try:
+        src = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    names = {f.name for f in dataclasses.fields(cls)}
+    out, current, above = {}, None, []
+    try:
+        for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+            if tok.type == tokenize.NAME and tok.start[1] == 4:
+                current = tok.string if tok.string in names else None   # a field's line, or a method's
+                if current is not None:
+                    out[current] = {"above": above, "beside": []}
+                above = []
+            elif tok.type == tokenize.COMMENT:
+                text = tok.string.lstrip("#").strip()
+                if not text:
+                    continue
+                if tok.start[1] == 4:          # a comment block at the body's indentation: the next field's
+                    above.append(text)
+                elif current is not None:
+                    out[current]["beside"].append(text)
+    except (tokenize.TokenError, IndentationError):
+        pass
+    return {k: v for k, v in out.items() if v["above"] or v["beside"]}
+
+
+def dump_yaml(obj, comments: bool = False) -> str:
+    """A config dataclass instance as the YAML text :func:`load_config` reads back; ``comments``: each
+    field with its comments from the source (:func:`field_comments`) beside it, as there."""
+    if not comments:
+        return yaml.safe_dump(to_mapping(obj), sort_keys=False, default_flow_style=None)
+    col, lines = 36, []
+
+    def emit(o, indent):
+        notes = field_comments(type(o))
+        for f in dataclasses.fields(o):
+            v = getattr(o, f.name)
+            note = notes.get(f.name, {"above": [], "beside": []})
+            if dataclasses.is_dataclass(v):
+                text = f"{f.name}:"
+                notes_f = [f"({type(v).__name__})"] + note["beside"]
+            else:
+                text = yaml.safe_dump({f.name: list(v) if isinstance(v, tuple) else v}, default_flow_style=True,
+                                      width=10 ** 6).strip()[1:-1]          # {name: value} -> name: value
+                notes_f = note["beside"]
+            lines.extend(" " * indent + "# " + c for c in note["above"])
+            head = " " * indent + text
+            for i, c in enumerate(notes_f or [None]):
+                if c is None:
+                    lines.append(head)
+                elif i == 0:
+                    lines.append(f"{head.ljust(col - 1)} # {c}")
+                else:
+                    lines.append(f"{'':{col}}# {c}")
+            if dataclasses.is_dataclass(v):
+                emit(v, indent + 2)
+
+    emit(obj, 0)
+    return "\n".join(lines) + "\n"

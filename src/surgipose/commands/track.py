@@ -315,7 +315,7 @@ def run_config(args):
         d = differences(cfg, TrackConfig())
         sys.stdout.write(yaml.safe_dump(d, sort_keys=False, default_flow_style=None) if d else "{}\n")
     else:
-        sys.stdout.write(dump_yaml(cfg))
+        sys.stdout.write(dump_yaml(cfg, comments=True))
     return 0
 
 
