@@ -1,11 +1,14 @@
 """Tracking benchmark on the project's synthetic videos: ADE / FDE / depth bias / joint errors /
 within 5 mm & 5 deg and fps per configuration.  Run:
     MUJOCO_GL=egl .venv/bin/python bench/bench_track.py [--frames 60] [--tool URDF] [--init coarse|gt] [--size WxH --fx F]
-        [--save DIR]
+        [--save DIR] [--config FILE]
+``--config``: tracker options over the defaults, as ``surgipose track --config`` (``surgipose config`` lists them).
 ``twin_5``: frames not within 5 mm / 5 deg of the truth but of its 180-degree roll twin (the same
 silhouette; see :func:`surgipose.joints.roll_twin`).  ``--init gt`` starts the first frame from the ground truth (an oracle, to measure the tracker alone);
 the default starts from the coarse estimator, as `surgipose track` does."""
 import argparse
+import copy
+import json
 import os
 import shutil
 import tempfile
@@ -27,6 +30,9 @@ from surgipose.table import read_csv
 from surgipose.tool import load_tool
 from surgipose.render.mesh import MeshRenderer
 from surgipose.smooth import SmoothConfig, smooth_table
+from surgipose.commands.track import track_config
+from surgipose.config import differences
+from surgipose.errors import SurgiposeError
 from surgipose.track import TrackConfig, track_frames, tracked_information
 from surgipose.videoread import iter_frames
 
@@ -44,6 +50,8 @@ def main():
     ap.add_argument("--init", default="coarse", choices=["coarse", "gt"])
     ap.add_argument("--method", default="lm", choices=["lm", "adam", "paper"],
                     help="paper: the seed's configuration (3x3x36 coarse, SSIM+MSE Adam, <= 10 iterations per frame)")
+    ap.add_argument("--config", type=Path, default=None, metavar="FILE",
+                    help="tracker options over the defaults, as `surgipose track --config FILE` (the lm method's rows)")
     ap.add_argument("--joint-prior", type=float, default=None,
                     help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
     ap.add_argument("--smooth", type=int, default=5,
@@ -70,6 +78,12 @@ def main():
     cam = Camera.pinhole(w, h, a.fx, name="bench")
     hdr = ["trajectory", "masks", "ADE_mm", "FDE_mm", "z_mean_mm", "pitch_deg", "yaw_deg", "jaw_deg", "within_5", "twin_5", "reinit", "lost",
            "fps_total", "fps_median"]
+    try:
+        base = track_config(a.config)    # the defaults, or a file's options over them (checked before any row)
+    except SurgiposeError as e:
+        raise SystemExit(f"bench_track: error: {e}") from None
+    if a.config is not None:
+        print(f"tracker options {a.config}: {json.dumps(differences(base, TrackConfig()))} over the defaults")
     print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), seed {a.seed}, init={a.init}, per-frame method={a.method}, "
           f"fine={a.fine}")
     print(" ".join(f"{h:>12}" for h in hdr))
@@ -95,7 +109,8 @@ def main():
                     rc.max_iters = 10
                     cfg = TrackConfig(method="adam", refine=rc, coarse=CoarseConfig(mode="paper"))
                 else:
-                    cfg = TrackConfig(method=a.method)
+                    cfg = copy.deepcopy(base)
+                    cfg.method = a.method
                     if a.joint_prior is not None:
                         cfg.lm.w_prior_q = a.joint_prior
                 prev = None
