@@ -40,8 +40,10 @@ def test_json_and_an_empty_file(tmp_path):
     cfg = load_config(p, TrackConfig())
     assert cfg.twin_margin == 0.2 and cfg.refine.plateau == (0.01, 3) and isinstance(cfg.refine.plateau[1], int)
     assert load_config(_write(tmp_path, ""), TrackConfig()) == TrackConfig()
-    # an int where a float is asked is the float
+    # an int where a float is asked is the float; PyYAML reads 1e-4 (no dot) as a string: still the number
     assert load_config(_write(tmp_path, "twin_margin: 1"), TrackConfig()).twin_margin == 1.0
+    cfg = load_config(_write(tmp_path, "recent_floor: 1e-4\nlm: {steps: [1e-4, 2e-5, 4e-5, 1e-3]}"), TrackConfig())
+    assert cfg.recent_floor == 1e-4 and cfg.lm.steps == (1e-4, 2e-5, 4e-5, 1e-3)
 
 
 @pytest.mark.parametrize("text, msg", [

@@ -42,7 +42,13 @@ def _kind(hint) -> str:
 
 
 def _number(v, hint):
-    """``v`` as the number type ``hint`` (int or float; a bool is neither), or raise TypeError."""
+    """``v`` as the number type ``hint`` (int or float; a bool is neither), or raise TypeError.  A float
+    may come as a string in exponent form: YAML 1.1 (PyYAML) reads ``1e-4``, without a dot, as one."""
+    if hint is float and isinstance(v, str):
+        try:
+            return float(v.strip())
+        except ValueError:
+            raise TypeError from None
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise TypeError
     if hint is int:
