@@ -17,6 +17,7 @@ from .errors import SurgiposeError
 COMMAND_MODULES = [
     "surgipose.commands.info",
     "surgipose.commands.track",
+    "surgipose.commands.batch",
     "surgipose.commands.evaluate",
     "surgipose.commands.segment",
     "surgipose.commands.export",

@@ -195,6 +195,9 @@ def run_track(args):
     changes = differences(cfg, TrackConfig())
     if getattr(args, "resume", False):
         _warn_other_options(out / "summary.json", changes)
+    # a summary of an earlier run no longer describes the folder once this one starts (it is written again at
+    # the end): without it an interrupted run is not taken for a finished one (surgipose batch skips those)
+    (out / "summary.json").unlink(missing_ok=True)
     n = info.n_frames if info.n_frames > 0 else None
     t0 = time.perf_counter()
     bar = tqdm(total=args.max_frames or n, unit="frame", desc="track")
