@@ -113,3 +113,33 @@ def test_track_removes_a_stale_summary_when_it_starts(clip, tmp_path, monkeypatc
     monkeypatch.setattr(track, "track_frames", boom)
     assert main(args) == 130
     assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_rows_of_one_tool_share_its_load_and_get_the_same_results(clip, tmp_path, monkeypatch):
+    """The second row of a tool reuses the first's model and renderers (one load per tool in a batch), and
+    its table is the same bytes as the first's, tracked with them fresh."""
+    import surgipose.commands.track as ct
+    from surgipose.cli import main
+
+    monkeypatch.setattr(ct, "_TRACKERS", {})
+    from surgipose.table import read_csv
+    import surgipose.tool as tool_mod
+
+    loads = []
+
+    orig = tool_mod.load_tool
+
+    def counting(*a, **k):
+        loads.append(a)
+        return orig(*a, **k)
+    monkeypatch.setattr(tool_mod, "load_tool", counting)
+    (tmp_path / "v").symlink_to(clip / "v")
+    m = _manifest(tmp_path, "video,camera,masks,out\n" + "".join(
+        f"v/video.mp4,v/camera.yaml,v/masks_noisy,o{k}\n" for k in (1, 2)))
+    assert main(["batch", str(m), "--", "--max-frames", "12", "--no-overlay"]) == 0
+    assert len(loads) == 1
+    for name in ("kinematics.csv", "kinematics_smoothed.csv"):
+        a, b = (read_csv(tmp_path / o / name) for o in ("o1", "o2"))
+        assert np.array_equal(a.T_camera_tooltip, b.T_camera_tooltip) and np.array_equal(a.q, b.q)
+        for col in ("status", "loss", "iou", "jaw_sd"):        # (not "ms": the seconds each row took)
+            assert list(a.extras[col]) == list(b.extras[col])

@@ -76,17 +76,32 @@ def register(sub):
     d.set_defaults(func=run_demo)
 
 
+_TRACKERS: dict = {}      # the last few tools loaded in this process (surgipose batch: one load per tool)
+KEEP_TRACKERS = 4
+
+
 def _tracker(tool, refine_renderer: str = "mesh", shaft_length="spec"):
     """-> (model, search renderer (round cones), fine renderer (exact meshes) or None).  ``shaft_length``:
-    as :func:`surgipose.tool.load_tool`'s."""
+    as :func:`surgipose.tool.load_tool`'s.  Kept for the next call with the same arguments (and the same
+    file on disk): loading a URDF's meshes and fitting its cones takes a second or two, which a batch of
+    short videos would pay per video (the renderers' caches are keyed by state and crop, not by video)."""
     from ..render.fit import get_primitives
     from ..render.mesh import MeshRenderer
     from ..render.primitives import PrimitiveRenderer
     from ..tool import load_tool
 
-    model = load_tool(tool, shaft_length)
-    fine = MeshRenderer(model) if refine_renderer == "mesh" else None
-    return model, PrimitiveRenderer(model, get_primitives(model)), fine
+    try:
+        stamp = os.stat(tool).st_mtime_ns
+    except (OSError, TypeError, ValueError):
+        stamp = None                     # "builtin" (or a name load_tool resolves itself)
+    key = (str(tool), stamp, refine_renderer, shaft_length)
+    if key not in _TRACKERS:
+        model = load_tool(tool, shaft_length)
+        fine = MeshRenderer(model) if refine_renderer == "mesh" else None
+        if len(_TRACKERS) >= KEEP_TRACKERS:
+            _TRACKERS.pop(next(iter(_TRACKERS)))
+        _TRACKERS[key] = (model, PrimitiveRenderer(model, get_primitives(model)), fine)
+    return _TRACKERS[key]
 
 
 def _shaft_tracker(args, masks, cam, n_frames: int, cfg):
