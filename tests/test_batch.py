@@ -143,3 +143,23 @@ def test_rows_of_one_tool_share_its_load_and_get_the_same_results(clip, tmp_path
         assert np.array_equal(a.T_camera_tooltip, b.T_camera_tooltip) and np.array_equal(a.q, b.q)
         for col in ("status", "loss", "iou", "jaw_sd"):        # (not "ms": the seconds each row took)
             assert list(a.extras[col]) == list(b.extras[col])
+
+
+def test_jobs_track_rows_side_by_side_with_the_same_results(clip, tmp_path):
+    """--jobs 2: the rows run in two worker processes; each table is the one the serial batch makes."""
+    from surgipose.cli import main
+    from surgipose.table import read_csv
+
+    (tmp_path / "v").symlink_to(clip / "v")
+    body = "".join(f"v/video.mp4,v/camera.yaml,v/{m},{{d}}/o{k}\n" for k, m in enumerate(["masks", "masks_noisy", "nope"]))
+    head = "video,camera,masks,out\n"
+    for d, jobs in (("serial", "1"), ("jobs", "2")):
+        m = _manifest(tmp_path, head + body.format(d=d), f"{d}.csv")
+        assert main(["batch", str(m), "--jobs", jobs, "--", "--max-frames", "8", "--no-overlay", "--smooth", "0"]) == 1
+        assert [r["status"] for r in _status(tmp_path / f"{d}_status.csv")] == ["done", "done", "failed"]
+    assert "nope" in _status(tmp_path / "jobs_status.csv")[2]["message"]
+    for k in range(2):
+        a, b = (read_csv(tmp_path / d / f"o{k}" / "kinematics.csv") for d in ("serial", "jobs"))
+        np.testing.assert_allclose(a.T_camera_tooltip, b.T_camera_tooltip, atol=1e-9)
+        np.testing.assert_allclose(a.q, b.q, atol=1e-9)
+        assert list(a.extras["status"]) == list(b.extras["status"])

@@ -40,6 +40,9 @@ def register(sub):
     p.add_argument("manifest", help="CSV with a header: video, camera, masks, out, and any surgipose track option")
     p.add_argument("--status", help="where the rows' statuses go (default: MANIFEST_status.csv beside it)")
     p.add_argument("--force", action="store_true", help="track rows again whose output is complete")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="videos tracked side by side, each in its own process with its share of the cores "
+                        "(default 1; no progress bars then, a line per finished video)")
     p.add_argument("track_args", nargs=argparse.REMAINDER,
                    help="after --: surgipose track options for every row (e.g. -- --tool lnd.urdf --no-overlay)")
     p.set_defaults(func=run_batch)
@@ -137,9 +140,11 @@ def _own_options(args) -> list:
     own = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     own.add_argument("--force", action="store_true")
     own.add_argument("--status")
+    own.add_argument("--jobs", type=int)
     ns, rest = own.parse_known_args(rest)
     args.force = args.force or ns.force
     args.status = ns.status or args.status
+    args.jobs = ns.jobs if ns.jobs is not None else args.jobs
     return rest + after
 
 
@@ -153,8 +158,8 @@ def _write_status(path: Path, records: list):
     os.replace(tmp, path)
 
 
-def _track_row(parser, argv: list, record: dict):
-    """One row tracked (its ``surgipose track`` output kept out of the batch's) -> fills ``record``."""
+def _track_row(parser, argv: list, progress: bool = True) -> dict:
+    """One row tracked (its ``surgipose track`` output kept out of the batch's) -> its status fields."""
     from ..errors import SurgiposeError
     from .track import run_track
 
@@ -165,12 +170,42 @@ def _track_row(parser, argv: list, record: dict):
     except SystemExit:
         lines = [ln for ln in err.getvalue().splitlines() if "error:" in ln]
         raise SurgiposeError(lines[-1].split("error:", 1)[1].strip() if lines else "bad track options") from None
+    args.progress = progress
     with contextlib.redirect_stdout(io.StringIO()):    # the summary JSON it prints is in summary.json
         run_track(args)
     s = json.loads((Path(args.out) / "summary.json").read_text())
     sc = s.get("status_counts", {})
-    record.update(status="done", frames=s.get("frames"), fps=round(s["fps"], 2) if s.get("fps") else "",
-                  **{k: sc.get(k, 0) for k in ("tracked", "reinitialised", "lost", "no_mask")})
+    return dict(status="done", frames=s.get("frames"), fps=round(s["fps"], 2) if s.get("fps") else "",
+                **{k: sc.get(k, 0) for k in ("tracked", "reinitialised", "lost", "no_mask")})
+
+
+def run_row(argv: list, out: str, progress: bool = True, parser=None) -> dict:
+    """One row, its failures caught (a SurgiposeError's message; any other error's, with its traceback in
+    OUT/error.txt: the other rows go on) -> its status fields and seconds.  A KeyboardInterrupt passes."""
+    from ..errors import SurgiposeError
+
+    t0 = time.perf_counter()
+    try:
+        rec = _track_row(parser or _track_parser(), argv, progress)
+    except SurgiposeError as e:
+        rec = dict(status="failed", message=" ".join(str(e).split()))
+    except Exception as e:                   # a bug on one video: reported, the others go on
+        rec = dict(status="failed", message=f"{type(e).__name__}: {' '.join(str(e).split())} "
+                                            f"(traceback in {Path(out) / 'error.txt'})")
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "error.txt").write_text(traceback.format_exc())
+    rec["seconds"] = round(time.perf_counter() - t0, 2)
+    return rec
+
+
+def _worker_init(threads: int):
+    """A --jobs worker: its share of the cores for the numeric libraries (set before they load)."""
+    for v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[v] = str(threads)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(threads)
 
 
 def run_batch(args):
@@ -180,6 +215,8 @@ def run_batch(args):
     parser = _track_parser()
     options = _options(parser)
     common = _own_options(args)
+    if args.jobs < 1:
+        raise SurgiposeError(f"--jobs {args.jobs}: must be >= 1")
     rows = read_manifest(manifest, options)
     argvs = []
     for row in rows:                     # every row's options made before the first is tracked
@@ -190,34 +227,59 @@ def run_batch(args):
     status = Path(args.status) if args.status else manifest.with_name(manifest.stem + "_status.csv")
     records = [{"line": r["_line"], "video": r["video"], "out": r["out"], "status": "pending"} for r in rows]
     _write_status(status, records)
-    counts = {"done": 0, "skipped": 0, "failed": 0}
-    for k, (row, argv, rec) in enumerate(zip(rows, argvs, records), start=1):
+    todo = []                            # (index, argv) of the rows to track
+    for k, (row, argv, rec) in enumerate(zip(rows, argvs, records)):
         out = Path(row["out"])
-        print(f"[{k}/{len(rows)}] {row['video']} -> {out}", file=sys.stderr)
         if (out / "summary.json").is_file() and not args.force:
             rec.update(status="skipped", message="done before (summary.json there; --force tracks it again)")
-        else:
-            if (out / "kinematics.csv").is_file() and not args.force:
-                argv = argv + ["--resume"]           # an interrupted run: go on after its last row
-            t0 = time.perf_counter()
+            continue
+        if (out / "kinematics.csv").is_file() and not args.force:
+            argv = argv + ["--resume"]               # an interrupted run: go on after its last row
+        todo.append((k, argv))
+    _write_status(status, records)
+    n_done = 0
+
+    def finished(k, rec):
+        nonlocal n_done
+        n_done += 1
+        records[k].update(rec)
+        _write_status(status, records)
+        what = (f"failed: {rec['message']}" if rec["status"] == "failed" else
+                f"{rec['frames']} frames, {rec['fps']} fps")
+        print(f"[{n_done}/{len(todo)}] {rows[k]['video']} -> {rows[k]['out']}: {what}", file=sys.stderr)
+
+    if args.jobs == 1 or len(todo) <= 1:
+        for k, argv in todo:
+            print(f"{rows[k]['video']} -> {rows[k]['out']}", file=sys.stderr)
             try:
-                _track_row(parser, argv, rec)
-            except SurgiposeError as e:
-                rec.update(status="failed", message=" ".join(str(e).split()))
+                rec = run_row(argv, rows[k]["out"], parser=parser)
             except KeyboardInterrupt:
-                rec.update(status="interrupted", message="stopped by the user (rerun the batch to resume)")
+                records[k].update(status="interrupted", message="stopped by the user (rerun the batch to resume)")
                 _write_status(status, records)
                 raise
-            except Exception as e:                   # a bug on one video: reported, the others go on
-                rec.update(status="failed", message=f"{type(e).__name__}: {' '.join(str(e).split())} "
-                                                    f"(traceback in {out / 'error.txt'})")
-                out.mkdir(parents=True, exist_ok=True)
-                (out / "error.txt").write_text(traceback.format_exc())
-            rec["seconds"] = round(time.perf_counter() - t0, 2)
-            if rec["status"] == "failed":
-                print(f"  failed: {rec['message']}", file=sys.stderr)
-        counts[rec["status"]] += 1
-        _write_status(status, records)
+            finished(k, rec)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        threads = max(1, (os.cpu_count() or 1) // args.jobs)
+        # spawn: each worker starts clean (no thread state, CUDA or numba of this process copied over)
+        with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                 initargs=(threads,)) as pool:
+            futures = {pool.submit(run_row, argv, rows[k]["out"], False): k for k, argv in todo}
+            try:
+                for f in as_completed(futures):
+                    finished(futures[f], f.result())
+            except KeyboardInterrupt:
+                for f, k in futures.items():
+                    if not f.done():
+                        f.cancel()
+                        records[k].update(status="interrupted", message="stopped by the user (rerun the batch "
+                                                                        "to resume)")
+                _write_status(status, records)
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+    counts = {s: sum(r["status"] == s for r in records) for s in ("done", "skipped", "failed")}
     print(f"batch: {counts['done']} tracked, {counts['skipped']} skipped (done before), {counts['failed']} failed; "
           f"statuses in {status}")
     return 1 if counts["failed"] else 0

@@ -159,7 +159,12 @@ def _undistorted_mask(cam, m):
 
 
 def run_track(args):
+    from functools import partial
+
     from tqdm import tqdm
+
+    # (args.progress False: no progress bars -- surgipose batch --jobs, whose videos run side by side)
+    tqdm = partial(tqdm, disable=True) if getattr(args, "progress", True) is False else tqdm
 
     from ..camera_io import is_stereo, load_camera
     from ..errors import SurgiposeError
@@ -269,7 +274,7 @@ def run_track(args):
             t1 = time.perf_counter()
             # rows the tracker did not fit in this run (an earlier run's, resumed) are read and cropped again
             bar = tqdm(total=len(table), unit="frame", desc="information",
-                       disable=all(int(f) in info for f in table.frame[table.valid]))
+                       **({"disable": True} if all(int(f) in info for f in table.frame[table.valid]) else {}))
             information = tracked_information(fine or renderer, table, cam.undistorted(),
                                               lambda i: _undistorted_mask(cam, masks[i]), cfg, progress=bar,
                                               known=info)
