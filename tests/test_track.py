@@ -242,7 +242,9 @@ def test_track_cli_options_file(tmp_path, video, capsys):
     assert summ["config_file"] == str(tmp_path / "a.yaml")
     est = read_csv(tmp_path / "o" / "kinematics.csv")
     assert len(est) == 4 and np.isnan(est.extras["jaw_sd"]).all()      # (the column stays, empty)
+    assert json.loads((tmp_path / "o" / "options.json").read_text())["config_changes"] == summ["config_changes"]
     capsys.readouterr()
+    (tmp_path / "o" / "summary.json").unlink()            # as if interrupted: options.json tells what it used
     assert main(args[:-1] + ["6", "--resume"]) == 0      # the defaults now: the warning says so
     err = capsys.readouterr().err
     assert "the run before used other tracker options" in err and '"twin_margin": 0.2' in err

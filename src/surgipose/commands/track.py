@@ -167,11 +167,11 @@ def run_track(args):
     tqdm = partial(tqdm, disable=True) if getattr(args, "progress", True) is False else tqdm
 
     from ..camera_io import is_stereo, load_camera
+    from ..config import differences
     from ..errors import SurgiposeError
     from ..masks import MaskSource
     from ..smooth import SmoothConfig
     from ..table import read_csv
-    from ..config import differences
     from ..track import TrackConfig, track_frames
     from ..videoread import iter_frames, probe, stereo_half
 
@@ -214,10 +214,12 @@ def run_track(args):
     out.mkdir(parents=True, exist_ok=True)
     changes = differences(cfg, TrackConfig())
     if getattr(args, "resume", False):
-        _warn_other_options(out / "summary.json", changes)
+        _warn_other_options(out / "options.json", changes)
     # a summary of an earlier run no longer describes the folder once this one starts (it is written again at
-    # the end): without it an interrupted run is not taken for a finished one (surgipose batch skips those)
+    # the end): without it an interrupted run is not taken for a finished one (surgipose batch skips those);
+    # the options are written now, so that a resume after an interruption can compare its own with them
     (out / "summary.json").unlink(missing_ok=True)
+    _write_json(out / "options.json", {"config_file": getattr(args, "config", None), "config_changes": changes})
     n = info.n_frames if info.n_frames > 0 else None
     t0 = time.perf_counter()
     bar = tqdm(total=args.max_frames or n, unit="frame", desc="track")
@@ -290,22 +292,27 @@ def run_track(args):
         write_overlay(args.video, table, model, fine or renderer, cam, out / "overlay.mp4", progress=bar, region=region)
         bar.close()
         summary["seconds_overlay"] = time.perf_counter() - t1
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, out / "summary.json")
+    _write_json(out / "summary.json", summary)
     print(json.dumps(summary, indent=2))
     return 0
 
 
-def _warn_other_options(summary_path: Path, changes: dict):
-    """A resumed run whose options differ from the run before it (its ``summary.json``): a warning (the
-    rows already written keep the earlier options)."""
+def _write_json(path: Path, obj):
+    """``obj`` as JSON into ``path``, atomically (never half-written)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def _warn_other_options(options_path: Path, changes: dict):
+    """A resumed run whose tracker options differ from the run before it (its ``options.json``, written
+    when that run started): a warning (the rows already written keep the earlier options)."""
     try:
-        before = json.loads(summary_path.read_text()).get("config_changes")
+        before = json.loads(options_path.read_text()).get("config_changes")
     except (OSError, ValueError, AttributeError):
-        return                           # no earlier summary (the run before was interrupted) or not ours
+        return                           # a folder of an older version, or not ours
     if before is not None and before != json.loads(json.dumps(changes)):
-        print(f"warning: {summary_path}: the run before used other tracker options ({json.dumps(before)} over the "
+        print(f"warning: {options_path}: the run before used other tracker options ({json.dumps(before)} over the "
               f"defaults, now {json.dumps(changes)}): the rows it wrote keep them", file=sys.stderr)
 
 
