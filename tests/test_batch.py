@@ -117,7 +117,8 @@ def test_track_removes_a_stale_summary_when_it_starts(clip, tmp_path, monkeypatc
 
 def test_rows_of_one_tool_share_its_load_and_get_the_same_results(clip, tmp_path, monkeypatch):
     """The second row of a tool reuses the first's model and renderers (one load per tool in a batch), and
-    its table is the same bytes as the first's, tracked with them fresh."""
+    its table is the first's, tracked with them fresh.  (The manifest starts with a spreadsheet's
+    byte-order mark.)"""
     import surgipose.commands.track as ct
     from surgipose.cli import main
 
@@ -134,7 +135,7 @@ def test_rows_of_one_tool_share_its_load_and_get_the_same_results(clip, tmp_path
         return orig(*a, **k)
     monkeypatch.setattr(tool_mod, "load_tool", counting)
     (tmp_path / "v").symlink_to(clip / "v")
-    m = _manifest(tmp_path, "video,camera,masks,out\n" + "".join(
+    m = _manifest(tmp_path, "\ufeffvideo,camera,masks,out\n" + "".join(
         f"v/video.mp4,v/camera.yaml,v/masks_noisy,o{k}\n" for k in (1, 2)))
     assert main(["batch", str(m), "--", "--max-frames", "12", "--no-overlay"]) == 0
     assert len(loads) == 1

@@ -69,7 +69,7 @@ def read_manifest(path: Path, options: dict) -> list[dict]:
     from ..errors import SurgiposeError
 
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:     # (a spreadsheet's byte-order mark)
             text = f.read()
     except (OSError, UnicodeDecodeError) as e:
         raise SurgiposeError(f"{path}: cannot read the manifest ({getattr(e, 'strerror', None) or e})") from None
