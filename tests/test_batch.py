@@ -164,3 +164,25 @@ def test_jobs_track_rows_side_by_side_with_the_same_results(clip, tmp_path):
         np.testing.assert_allclose(a.T_camera_tooltip, b.T_camera_tooltip, atol=1e-9)
         np.testing.assert_allclose(a.q, b.q, atol=1e-9)
         assert list(a.extras["status"]) == list(b.extras["status"])
+
+
+def test_an_interrupted_batch_says_which_rows_to_resume(clip, tmp_path, monkeypatch):
+    import surgipose.commands.batch as batch
+    from surgipose.cli import main
+
+    (tmp_path / "v").symlink_to(clip / "v")
+    m = _manifest(tmp_path, "video,camera,masks,out\n" + "".join(
+        f"v/video.mp4,v/camera.yaml,v/masks,o{k}\n" for k in range(3)))
+    real, calls = batch.run_row, []
+
+    def stop_on_second(argv, out, progress=True, parser=None):
+        calls.append(out)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(argv, out, progress, parser)
+    monkeypatch.setattr(batch, "run_row", stop_on_second)
+    assert main(["batch", str(m), "--", "--max-frames", "2", "--no-overlay", "--smooth", "0"]) == 130
+    assert [r["status"] for r in _status(tmp_path / "m_status.csv")] == ["done", "interrupted", "pending"]
+    monkeypatch.setattr(batch, "run_row", real)
+    assert main(["batch", str(m), "--", "--max-frames", "2", "--no-overlay", "--smooth", "0"]) == 0
+    assert [r["status"] for r in _status(tmp_path / "m_status.csv")] == ["skipped", "done", "done"]

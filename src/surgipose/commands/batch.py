@@ -199,7 +199,11 @@ def run_row(argv: list, out: str, progress: bool = True, parser=None) -> dict:
 
 
 def _worker_init(threads: int):
-    """A --jobs worker: its share of the cores for the numeric libraries (set before they load)."""
+    """A --jobs worker: its share of the cores for the numeric libraries (set before they load); Ctrl-C is
+    the batch's to handle (it stops the workers), not each worker's."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     for v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[v] = str(threads)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -264,21 +268,24 @@ def run_batch(args):
 
         threads = max(1, (os.cpu_count() or 1) // args.jobs)
         # spawn: each worker starts clean (no thread state, CUDA or numba of this process copied over)
-        with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                                 initargs=(threads,)) as pool:
-            futures = {pool.submit(run_row, argv, rows[k]["out"], False): k for k, argv in todo}
-            try:
-                for f in as_completed(futures):
-                    finished(futures[f], f.result())
-            except KeyboardInterrupt:
-                for f, k in futures.items():
-                    if not f.done():
-                        f.cancel()
-                        records[k].update(status="interrupted", message="stopped by the user (rerun the batch "
-                                                                        "to resume)")
-                _write_status(status, records)
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
+        pool = ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                   initargs=(threads,))
+        futures = {pool.submit(run_row, argv, rows[k]["out"], False): k for k, argv in todo}
+        reported = set()
+        try:
+            for f in as_completed(futures):
+                finished(futures[f], f.result())
+                reported.add(futures[f])
+        except KeyboardInterrupt:
+            # the workers ignore Ctrl-C (_worker_init): stopped here, their rows left to be resumed
+            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            for k in set(futures.values()) - reported:
+                records[k].update(status="interrupted", message="stopped by the user (rerun the batch to resume)")
+            _write_status(status, records)
+            raise
+        pool.shutdown()
     counts = {s: sum(r["status"] == s for r in records) for s in ("done", "skipped", "failed")}
     print(f"batch: {counts['done']} tracked, {counts['skipped']} skipped (done before), {counts['failed']} failed; "
           f"statuses in {status}")
