@@ -57,6 +57,7 @@ def test_batch_tracks_rows_isolates_a_failure_and_resumes(clip, tmp_path, capsys
     assert [r["status"] for r in st] == ["skipped", "failed", "done"]
     o3 = read_csv(root / "o3" / "kinematics.csv")
     assert list(o3.frame) == list(range(5))
+    assert st[2]["rows"] == "5" and st[2]["frames"] == "3"      # 2 rows before, 3 frames this run
     assert (root / "o1" / "kinematics.csv").read_bytes() == before
     # --force tracks a done row again from scratch, with the new options
     m2 = _manifest(root, "video,camera,masks,out,no_overlay\nv/video.mp4,v/camera.yaml,v/masks,o1,true\n", "m2.csv")

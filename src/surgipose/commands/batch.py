@@ -10,7 +10,8 @@ again from scratch); one with a ``kinematics.csv`` but no summary (an interrupte
 A row that fails (a missing file, bad masks, ...) is reported and the others go on; the status of
 every row is rewritten after each one into ``MANIFEST_status.csv`` beside the manifest (or
 ``--status FILE``): its line in the manifest, video, out, status (pending, done, skipped, failed,
-interrupted), frames, fps, the tracker's status counts, seconds and the failure's message.  Exit code 0
+interrupted), rows (in its kinematics.csv), frames, fps and the tracker's status counts (of this run:
+a resumed row's new frames), seconds and the failure's message.  Exit code 0
 when no row failed, 1 otherwise, 2 for a manifest that cannot be used (nothing is tracked then).
 """
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pathlib import Path
 
 REQUIRED = ("video", "camera", "masks", "out")
 PATHS = ("video", "camera", "masks", "out", "config")        # columns resolved against the manifest's folder
-STATUS_COLS = ("line", "video", "out", "status", "frames", "fps", "tracked", "reinitialised", "lost", "no_mask",
+STATUS_COLS = ("line", "video", "out", "status", "rows", "frames", "fps", "tracked", "reinitialised", "lost", "no_mask",
                "seconds", "message")
 TRUE, FALSE = ("1", "true", "yes", "y", "on"), ("0", "false", "no", "n", "off")
 
@@ -173,9 +174,12 @@ def _track_row(parser, argv: list, progress: bool = True) -> dict:
     args.progress = progress
     with contextlib.redirect_stdout(io.StringIO()):    # the summary JSON it prints is in summary.json
         run_track(args)
+    from ..table import read_csv
+
     s = json.loads((Path(args.out) / "summary.json").read_text())
     sc = s.get("status_counts", {})
-    return dict(status="done", frames=s.get("frames"), fps=round(s["fps"], 2) if s.get("fps") else "",
+    # rows: the table's (a resumed row's earlier ones too); frames and the counts: this run's
+    return dict(status="done", rows=len(read_csv(Path(args.out) / "kinematics.csv")), frames=s.get("frames"), fps=round(s["fps"], 2) if s.get("fps") else "",
                 **{k: sc.get(k, 0) for k in ("tracked", "reinitialised", "lost", "no_mask")})
 
 
