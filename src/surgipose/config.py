@@ -150,9 +150,9 @@ def differences(obj, base) -> dict:
 
 
 def load_config(path, default):
-    """Read the YAML (or JSON) file ``path`` over the dataclass instance ``default`` -> new instance;
-    a missing or unreadable file, bad syntax, an unknown key or a wrong value: a one-line
-    :class:`SurgiposeError` naming the file."""
+    """Read the YAML (or JSON) file ``path`` over the dataclass instance ``default`` -> new instance,
+    checked by its ``check()`` where it has one; a missing or unreadable file, bad syntax, an unknown key,
+    a wrong value or a failed check: a one-line :class:`SurgiposeError` naming the file."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -166,7 +166,13 @@ def load_config(path, default):
                              f"file ({first})") from None
     if data is None:
         data = {}
-    return apply_mapping(default, data, str(path))
+    cfg = apply_mapping(default, data, str(path))
+    if callable(getattr(cfg, "check", None)):       # the dataclass's own range / choice checks (TrackConfig.check)
+        try:
+            cfg.check()
+        except ValueError as e:
+            raise SurgiposeError(f"{path}: {e}") from None
+    return cfg
 
 
 def field_comments(cls) -> dict:

@@ -169,6 +169,7 @@ def run_track(args):
     from ..camera_io import is_stereo, load_camera
     from ..config import differences
     from ..errors import SurgiposeError
+    from ..fileio import write_json
     from ..masks import MaskSource
     from ..smooth import SmoothConfig
     from ..table import read_csv
@@ -219,7 +220,8 @@ def run_track(args):
     # the end): without it an interrupted run is not taken for a finished one (surgipose batch skips those);
     # the options are written now, so that a resume after an interruption can compare its own with them
     (out / "summary.json").unlink(missing_ok=True)
-    _write_json(out / "options.json", {"config_file": getattr(args, "config", None), "config_changes": changes})
+    write_json(out / "options.json", {"config_file": getattr(args, "config", None), "config_changes": changes},
+               indent=2)
     n = info.n_frames if info.n_frames > 0 else None
     t0 = time.perf_counter()
     bar = tqdm(total=args.max_frames or n, unit="frame", desc="track")
@@ -292,16 +294,9 @@ def run_track(args):
         write_overlay(args.video, table, model, fine or renderer, cam, out / "overlay.mp4", progress=bar, region=region)
         bar.close()
         summary["seconds_overlay"] = time.perf_counter() - t1
-    _write_json(out / "summary.json", summary)
+    write_json(out / "summary.json", summary, indent=2)
     print(json.dumps(summary, indent=2))
     return 0
-
-
-def _write_json(path: Path, obj):
-    """``obj`` as JSON into ``path``, atomically (never half-written)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def _warn_other_options(options_path: Path, changes: dict):
@@ -318,20 +313,12 @@ def _warn_other_options(options_path: Path, changes: dict):
 
 def track_config(path):
     """The tracker's options: :class:`surgipose.track.TrackConfig` read from the file ``path`` over its
-    defaults (:func:`surgipose.config.load_config`) and checked (``TrackConfig.check``), or the defaults
+    defaults (:func:`surgipose.config.load_config`, which runs ``TrackConfig.check``), or the defaults
     (``path`` None); a bad file: a one-line error naming it."""
     from ..config import load_config
-    from ..errors import SurgiposeError
     from ..track import TrackConfig
 
-    if path is None:
-        return TrackConfig()
-    cfg = load_config(path, TrackConfig())
-    try:
-        cfg.check()
-    except ValueError as e:
-        raise SurgiposeError(f"{path}: {e}") from None
-    return cfg
+    return TrackConfig() if path is None else load_config(path, TrackConfig())
 
 
 def run_config(args):

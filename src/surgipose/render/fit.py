@@ -22,6 +22,7 @@ import numpy as np
 import torch
 import trimesh
 
+from ..fileio import write_json
 from ..geometry import look_at, np_invert
 from ..tool.model import PARTS, ToolModel
 from .primitives import PrimitiveRenderer, PrimitiveSet, _numba_available, render_torch
@@ -33,13 +34,6 @@ def cache_dir() -> Path:
     d = Path(os.environ.get("SURGIPOSE_CACHE", Path.home() / ".cache" / "surgipose"))
     d.mkdir(parents=True, exist_ok=True)
     return d
-
-
-def write_cache_json(path: Path, obj) -> None:
-    """``obj`` as JSON at ``path`` in the cache folder, atomically (a temporary file renamed over it)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj))
-    os.replace(tmp, path)
 
 
 def _model_hash(model: ToolModel, max_prims: int) -> str:
@@ -289,7 +283,7 @@ def get_primitives(model: ToolModel, use_cache: bool = True, refine: bool = True
         info["seconds"] = round(time.perf_counter() - t0, 1)
     prims = snap_shaft(model, prims)
     if use_cache:
-        write_cache_json(path, {"prims": prims.to_dict(), "fit": info})
+        write_json(path, {"prims": prims.to_dict(), "fit": info})
     return prims
 
 

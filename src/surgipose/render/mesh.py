@@ -450,7 +450,8 @@ def cached_agreement(search, fine: "MeshRenderer", model: ToolModel, n: int = 8,
     import hashlib
     import json
 
-    from .fit import _model_hash, cache_dir, write_cache_json
+    from ..fileio import write_json
+    from .fit import _model_hash, cache_dir
 
     prims = getattr(search, "prims", None)
     if prims is None:
@@ -470,7 +471,7 @@ def cached_agreement(search, fine: "MeshRenderer", model: ToolModel, n: int = 8,
         value = silhouette_agreement(search, fine, model, n, size, seed)
         if path is not None:
             try:
-                write_cache_json(path, {"agreement": value, "tool": model.name})
+                write_json(path, {"agreement": value, "tool": model.name})
             except OSError:                  # a read-only cache: computed again next time
                 pass
     _AGREEMENT[key] = value
