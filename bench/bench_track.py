@@ -29,9 +29,8 @@ from surgipose.synth.video import render_video
 from surgipose.table import read_csv
 from surgipose.tool import load_tool
 from surgipose.render.mesh import MeshRenderer
-from surgipose.smooth import SmoothConfig, smooth_table
-from surgipose.commands.track import track_config
-from surgipose.config import differences
+from surgipose.smooth import smooth_table
+from surgipose.commands.track import option_changes, smoother, track_options
 from surgipose.errors import SurgiposeError
 from surgipose.track import TrackConfig, track_frames, tracked_information
 from surgipose.videoread import iter_frames
@@ -54,9 +53,10 @@ def main():
                     help="tracker options over the defaults, as `surgipose track --config FILE` (the lm method's rows)")
     ap.add_argument("--joint-prior", type=float, default=None,
                     help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
-    ap.add_argument("--smooth", type=int, default=5,
-                    help="also report the smoothed trajectory (smooth.SmoothConfig, this window; 0: off)")
-    ap.add_argument("--smooth-method", default="information", choices=["information", "median", "local"],
+    ap.add_argument("--smooth", type=int, default=None,
+                    help="also report the smoothed trajectory (smooth.SmoothConfig, this window; default 5 or the "
+                         "options file's smooth: window; 0: off)")
+    ap.add_argument("--smooth-method", default=None, choices=["information", "median", "local"],
                     help="smoothing method (smooth.SmoothConfig.method): rows '+infN' (median then information-"
                          "weighted, surgipose track's default), '+medN' (running median) or '+smN' (local fit)")
     ap.add_argument("--fine", default="mesh", choices=["mesh", "none"],
@@ -79,11 +79,14 @@ def main():
     hdr = ["trajectory", "masks", "ADE_mm", "FDE_mm", "z_mean_mm", "pitch_deg", "yaw_deg", "jaw_deg", "within_5", "twin_5", "reinit", "lost",
            "fps_total", "fps_median"]
     try:
-        base = track_config(a.config)    # the defaults, or a file's options over them (checked before any row)
+        # the defaults, or a file's options over them (checked before any row), and the smoother as `surgipose
+        # track` makes it (the file's smooth: section, --smooth / --smooth-method where given)
+        base, smooth_file = track_options(a.config)
+        smooth_cfg = smoother(smooth_file, a.smooth, a.smooth_method)
     except SurgiposeError as e:
         raise SystemExit(f"bench_track: error: {e}") from None
     if a.config is not None:
-        print(f"tracker options {a.config}: {json.dumps(differences(base, TrackConfig()))} over the defaults")
+        print(f"tracker options {a.config}: {json.dumps(option_changes(base, smooth_file))} over the defaults")
     print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), seed {a.seed}, init={a.init}, per-frame method={a.method}, "
           f"fine={a.fine}")
     print(" ".join(f"{h:>12}" for h in hdr))
@@ -119,7 +122,8 @@ def main():
                     prev = (gt.T_camera_shaft[0], gt.q[0])
                 t0 = time.perf_counter()
                 # the smoother's information from the tracker, as `surgipose track` makes it
-                made = {} if a.smooth > 1 and a.smooth_method == "information" else None
+                smoothing = smooth_cfg is not None and smooth_cfg.window > 1
+                made = {} if smoothing and smooth_cfg.method == "information" else None
                 summ = track_frames(renderer, model, cam, frames, lambda i: ms[i], out, cfg, initial=prev,
                                     fine=fine, information=made)
                 dt = time.perf_counter() - t0 - summ["seconds_per_stage"].get("information", 0.0)
@@ -127,12 +131,11 @@ def main():
                 sc = summ["status_counts"]
                 ms_frame = summ["ms_per_frame_median"]
                 runs, info = [(mk, est)], None
-                if a.smooth > 1:
-                    tag = {"local": "sm", "median": "med", "information": "inf"}[a.smooth_method]
+                if smoothing:
+                    tag = {"local": "sm", "median": "med", "information": "inf"}[smooth_cfg.method]
                     info = (tracked_information(fine or renderer, est, cam, lambda i: ms[i], cfg, known=made)
                             if made is not None else None)
-                    runs.append((f"{mk}+{tag}{a.smooth}",
-                                 smooth_table(est, model, SmoothConfig(a.smooth, method=a.smooth_method), info)))
+                    runs.append((f"{mk}+{tag}{smooth_cfg.window}", smooth_table(est, model, smooth_cfg, info)))
                 if a.save is not None:
                     a.save.mkdir(parents=True, exist_ok=True)
                     shutil.copyfile(out, a.save / f"{traj}_{mk}.csv")

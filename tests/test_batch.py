@@ -67,6 +67,33 @@ def test_batch_tracks_rows_isolates_a_failure_and_resumes(clip, tmp_path, capsys
     assert len(read_csv(root / "o1" / "kinematics.csv")) == 2 and not (root / "o1" / "overlay.mp4").exists()
 
 
+def test_a_row_done_before_with_other_options_is_skipped_with_a_warning(clip, tmp_path, capsys):
+    """A row whose summary.json records other options-file changes than its options file gives now is still
+    skipped (its rows stand), but its status message and a warning say so, with both sets of changes."""
+    from surgipose.cli import main
+
+    (tmp_path / "v").symlink_to(clip / "v")
+    (tmp_path / "o.yaml").write_text("twin_margin: 0.2\n")
+    m = _manifest(tmp_path, "video,camera,masks,out,config\nv/video.mp4,v/camera.yaml,v/masks,o1,o.yaml\n")
+    common = ["--", "--max-frames", "2", "--smooth", "0", "--no-overlay"]
+    assert main(["batch", str(m)] + common) == 0
+    capsys.readouterr()
+    assert main(["batch", str(m)] + common) == 0              # the same options: skipped, nothing said
+    st = _status(tmp_path / "m_status.csv")
+    assert st[0]["status"] == "skipped" and "other options" not in st[0]["message"]
+    assert "warning" not in capsys.readouterr().err
+    (tmp_path / "o.yaml").write_text("twin_margin: 0.2\nsmooth: {information_scale: 0.5}\n")
+    before = (tmp_path / "o1" / "kinematics.csv").read_bytes()
+    assert main(["batch", str(m)] + common) == 0
+    st = _status(tmp_path / "m_status.csv")
+    msg = st[0]["message"]
+    assert st[0]["status"] == "skipped" and "--force tracks it again" in msg
+    assert ('done with other options ({"twin_margin": 0.2} over the defaults, now {"twin_margin": 0.2, '
+            '"smooth": {"information_scale": 0.5}})') in msg
+    assert f"line 2: {msg}" in capsys.readouterr().err
+    assert (tmp_path / "o1" / "kinematics.csv").read_bytes() == before
+
+
 @pytest.mark.parametrize("text, msg", [
     ("video,camera,out\na,b,c\n", "has no column masks"),
     ("video,camera,masks,out,bogus\n", "unknown column 'bogus' (not a surgipose track option"),

@@ -77,6 +77,40 @@ def test_a_missing_file_and_a_dataclass_check(tmp_path):
         apply_mapping(SmoothConfig(), {"window": 4}, "here")
 
 
+def test_an_options_files_smooth_section_sets_the_smoother_and_the_command_line_wins(tmp_path):
+    """``smooth:`` in an options file is the smoother's SmoothConfig over surgipose track's default (5 frames,
+    "information"); --smooth / --smooth-method given on the command line win over its window and method;
+    --smooth 0 is off; a bad value names the file and the section, a bad --smooth names the flag."""
+    from surgipose.commands.track import default_smoother, smoother, track_options
+    from surgipose.config import load_options
+    from surgipose.smooth import SmoothConfig
+
+    assert track_options(None) == (TrackConfig(), SmoothConfig(5, method="information"))
+    p = _write(tmp_path, "twin_margin: 0.2\nsmooth:\n  window: 7\n  information_scale: 0.5\n")
+    cfg, sm = track_options(p)
+    assert cfg == TrackConfig(twin_margin=0.2)
+    assert sm == SmoothConfig(7, method="information", information_scale=0.5)
+    assert differences(sm, default_smoother()) == {"window": 7, "information_scale": 0.5}
+    assert smoother(sm, None, None) == sm
+    assert smoother(sm, 9, "median") == SmoothConfig(9, method="median", information_scale=0.5)
+    assert smoother(sm, 0, "median") is None
+    with pytest.raises(SurgiposeError, match=r"^--smooth 4: smoothing window must be an odd number"):
+        smoother(sm, 4, None)
+    # the section is not a tracker field: load_config alone refuses it, and a file without it is as before
+    with pytest.raises(SurgiposeError, match="unknown key 'smooth'"):
+        load_config(p, TrackConfig())
+    assert load_options(_write(tmp_path, "twin_margin: 0.2\n", "n.yaml"), TrackConfig(), {"smooth": sm})[1] == {"smooth": sm}
+    for text, msg in [("smooth:\n  window: 4\n", "smooth: smoothing window must be an odd number of frames"),
+                      ("smooth:\n  windw: 3\n", "smooth: unknown key 'windw' (SmoothConfig has no such field; "
+                                                  "did you mean 'window'?)"),
+                      ("smooth: 3\n", "smooth: expected a mapping of SmoothConfig fields, got 3"),
+                      ("smooth:\n  method: mean\n", "smooth: unknown smoothing method 'mean'")]:
+        b = _write(tmp_path, text, "b.yaml")
+        with pytest.raises(SurgiposeError) as e:
+            track_options(b)
+        assert str(e.value).startswith(f"{b}: ") and msg in str(e.value)
+
+
 def test_track_config_check_rejects_what_the_tracker_cannot_use():
     TrackConfig().check()
     for bad, msg in [({"fine_mode": "fast"}, "fine_mode"), ({"method": "sgd"}, "method"),
@@ -89,18 +123,21 @@ def test_track_config_check_rejects_what_the_tracker_cannot_use():
 def test_surgipose_config_prints_the_defaults_and_the_changes(tmp_path, capsys):
     from surgipose.cli import main
 
+    from surgipose.commands.track import default_smoother, track_options
+
     assert main(["config"]) == 0
     out = capsys.readouterr().out
-    assert load_config(_write(tmp_path, out), TrackConfig()) == TrackConfig()
+    assert track_options(_write(tmp_path, out)) == (TrackConfig(), default_smoother())
+    assert "\nsmooth:                             # (SmoothConfig)\n  window: 5 " in out
     lines = out.splitlines()
     # each field with the source's comments: beside it, and a block above it (LMConfig.jaw_min's)
     assert any(l.startswith("crop_size: 128 ") and l.endswith("# distal crop (wrist, jaws)") for l in lines)
     k = lines.index("  jaw_min: 0.0")
     assert lines[k - 1].startswith("  # ") and "jaw_min" in lines[k - 2] + lines[k - 1]
     assert lines[lines.index(next(l for l in lines if l.startswith("lm:")))].endswith("# (LMConfig)")
-    p = _write(tmp_path, "twin_margin: 0.2\nlm: {max_iters: 4}\n", "c.yaml")
+    p = _write(tmp_path, "twin_margin: 0.2\nlm: {max_iters: 4}\nsmooth: {velocity_yaw: null}\n", "c.yaml")
     assert main(["config", "--config", str(p), "--changed"]) == 0
-    assert capsys.readouterr().out == "twin_margin: 0.2\nlm: {max_iters: 4}\n"
+    assert capsys.readouterr().out == "twin_margin: 0.2\nlm: {max_iters: 4}\nsmooth: {velocity_yaw: null}\n"
     assert main(["config", "--config", str(_write(tmp_path, "fine_mode: fast", "b.yaml"))]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "b.yaml: unknown fine_mode 'fast'" in err[0]

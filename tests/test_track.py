@@ -233,19 +233,27 @@ def test_track_cli_options_file(tmp_path, video, capsys):
     from surgipose.table import read_csv
 
     cam, paths = video
-    (tmp_path / "a.yaml").write_text("report_sd: false\ntwin_margin: 0.2\n")
+    (tmp_path / "a.yaml").write_text("report_sd: false\ntwin_margin: 0.2\nsmooth: {window: 3, method: median}\n")
     args = ["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
-            "--out", str(tmp_path / "o"), "--no-overlay", "--smooth", "0", "--max-frames", "4"]
+            "--out", str(tmp_path / "o"), "--no-overlay", "--max-frames", "4"]
     assert main(args + ["--config", str(tmp_path / "a.yaml")]) == 0
     summ = json.loads((tmp_path / "o" / "summary.json").read_text())
-    assert summ["config_changes"] == {"report_sd": False, "twin_margin": 0.2}
+    assert summ["config_changes"] == {"report_sd": False, "twin_margin": 0.2,
+                                      "smooth": {"window": 3, "method": "median"}}
+    # the file's smoother: a 3-frame running median of the table (dVRK joints, shaft origin)
+    assert summ["smoothed"]["window_frames"] == 3 and summ["smoothed"]["method"] == "median"
+    sm = read_csv(tmp_path / "o" / "kinematics_smoothed.csv")
+    raw = read_csv(tmp_path / "o" / "kinematics.csv")
+    np.testing.assert_allclose(sm.dvrk[1], np.median(raw.dvrk[:3], axis=0), atol=1e-9)
+    np.testing.assert_allclose(sm.T_camera_shaft[1, :3, 3], np.median(raw.T_camera_shaft[:3, :3, 3], axis=0), atol=1e-9)
+    args += ["--smooth", "0"]
     assert summ["config_file"] == str(tmp_path / "a.yaml")
     est = read_csv(tmp_path / "o" / "kinematics.csv")
     assert len(est) == 4 and np.isnan(est.extras["jaw_sd"]).all()      # (the column stays, empty)
     assert json.loads((tmp_path / "o" / "options.json").read_text())["config_changes"] == summ["config_changes"]
     capsys.readouterr()
     (tmp_path / "o" / "summary.json").unlink()            # as if interrupted: options.json tells what it used
-    assert main(args[:-1] + ["6", "--resume"]) == 0      # the defaults now: the warning says so
+    assert main(args[:-3] + ["6", "--smooth", "0", "--resume"]) == 0      # the defaults now: the warning says so
     err = capsys.readouterr().err
     assert "the run before used other tracker options" in err and '"twin_margin": 0.2' in err
     assert len(read_csv(tmp_path / "o" / "kinematics.csv")) == 6

@@ -1,13 +1,17 @@
 """Typed configuration files: a YAML or JSON mapping of a config dataclass's fields (nested dataclasses as
 nested mappings) applied over its defaults, every key and value checked.
 
-``surgipose track --config FILE`` reads :class:`surgipose.track.TrackConfig` this way, and
-``surgipose config`` prints the defaults in the same form, e.g.::
+``surgipose track --config FILE`` reads :class:`surgipose.track.TrackConfig` this way, and the
+smoother's :class:`surgipose.smooth.SmoothConfig` under the key ``smooth``; ``surgipose config`` prints
+the defaults in the same form, e.g.::
 
     noisy_jaw_lines: 2          # the wrist / jaw search refines both jaws' lines
     twin_margin: 0.2
     lm:
       max_iters: 4              # the other LMConfig fields keep TrackConfig's defaults
+    smooth:
+      information_scale: 0.5    # kinematics_smoothed.csv's smoother (its window and method: also --smooth N,
+                                # --smooth-method, which win over the file)
 
 Units are the dataclasses' own: SI (metres, radians, seconds) unless a field's name says ``_deg`` or
 ``_px``.  A key that is not a field, or a value of the wrong type, is an error naming the file, the key
@@ -153,6 +157,13 @@ def load_config(path, default):
     """Read the YAML (or JSON) file ``path`` over the dataclass instance ``default`` -> new instance,
     checked by its ``check()`` where it has one; a missing or unreadable file, bad syntax, an unknown key,
     a wrong value or a failed check: a one-line :class:`SurgiposeError` naming the file."""
+    return load_options(path, default)[0]
+
+
+def load_options(path, default, sections: dict | None = None):
+    """:func:`load_config` of a file that may also hold ``sections`` ({top-level key: dataclass instance}),
+    each a mapping of that dataclass's fields read over it (e.g. ``smooth:`` for the smoother beside the
+    tracker's own fields) -> (instance, {key: instance}), each checked as :func:`load_config` checks."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -166,12 +177,23 @@ def load_config(path, default):
                              f"file ({first})") from None
     if data is None:
         data = {}
-    cfg = apply_mapping(default, data, str(path))
-    if callable(getattr(cfg, "check", None)):       # the dataclass's own range / choice checks (TrackConfig.check)
+    if not isinstance(data, dict):
+        raise SurgiposeError(f"{path}: expected a mapping of {type(default).__name__} fields, got {data!r}")
+    data, extra = dict(data), {}
+    for key, d in (sections or {}).items():
+        sub = data.pop(key, None)
+        extra[key] = _checked(d if sub is None else apply_mapping(d, sub, f"{path}: {key}"), f"{path}: {key}")
+    return _checked(apply_mapping(default, data, str(path)), str(path)), extra
+
+
+def _checked(cfg, where: str):
+    """``cfg`` after its dataclass's own range / choice checks (``check()``, e.g. TrackConfig.check), where it
+    has them; a failed one: a one-line error starting with ``where``."""
+    if callable(getattr(cfg, "check", None)):
         try:
             cfg.check()
         except ValueError as e:
-            raise SurgiposeError(f"{path}: {e}") from None
+            raise SurgiposeError(f"{where}: {e}") from None
     return cfg
 
 
@@ -211,11 +233,13 @@ def field_comments(cls) -> dict:
     return {k: v for k, v in out.items() if v["above"] or v["beside"]}
 
 
-def dump_yaml(obj, comments: bool = False) -> str:
-    """A config dataclass instance as the YAML text :func:`load_config` reads back; ``comments``: each
-    field with its comments from the source (:func:`field_comments`) beside it, as there."""
+def dump_yaml(obj, comments: bool = False, sections: dict | None = None) -> str:
+    """A config dataclass instance as the YAML text :func:`load_config` reads back (``sections``: {key:
+    dataclass instance} after it, as :func:`load_options` reads them); ``comments``: each field with its
+    comments from the source (:func:`field_comments`) beside it, as there."""
     if not comments:
-        return yaml.safe_dump(to_mapping(obj), sort_keys=False, default_flow_style=None)
+        data = {**to_mapping(obj), **{k: to_mapping(v) for k, v in (sections or {}).items()}}
+        return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
     col, lines = 36, []
 
     def emit(o, indent):
@@ -243,4 +267,7 @@ def dump_yaml(obj, comments: bool = False) -> str:
                 emit(v, indent + 2)
 
     emit(obj, 0)
+    for key, sec in (sections or {}).items():
+        lines.append(f"{(key + ':').ljust(col - 1)} # ({type(sec).__name__})")
+        emit(sec, 2)
     return "\n".join(lines) + "\n"

@@ -149,6 +149,25 @@ def _own_options(args) -> list:
     return rest + after
 
 
+def _other_options(parser, argv: list, summary: Path) -> str:
+    """For a row done before: "" where its summary.json's ``config_changes`` are what the row's options file
+    changes now (or either cannot be told), else a note of both (the row is still skipped)."""
+    from ..errors import SurgiposeError
+    from .track import option_changes, track_options
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = parser.parse_args(argv)
+        now = json.loads(json.dumps(option_changes(*track_options(args.config))))
+        before = json.loads(summary.read_text()).get("config_changes")
+    except (SystemExit, SurgiposeError, OSError, ValueError, AttributeError):
+        return ""
+    if before is None or before == now:
+        return ""
+    return f"; done with other options ({json.dumps(before)} over the defaults, now {json.dumps(now)})"
+
+
 def _write_status(path: Path, records: list):
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as f:
@@ -239,7 +258,10 @@ def run_batch(args):
     for k, (row, argv, rec) in enumerate(zip(rows, argvs, records)):
         out = Path(row["out"])
         if (out / "summary.json").is_file() and not args.force:
-            rec.update(status="skipped", message="done before (summary.json there; --force tracks it again)")
+            rec.update(status="skipped", message="done before (summary.json there; --force tracks it again)"
+                       + _other_options(parser, argv, out / "summary.json"))
+            if "other options" in rec["message"]:
+                print(f"warning: {manifest}: line {row['_line']}: {rec['message']}", file=sys.stderr)
             continue
         if (out / "kinematics.csv").is_file() and not args.force:
             argv = argv + ["--resume"]               # an interrupted run: go on after its last row

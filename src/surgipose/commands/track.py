@@ -53,17 +53,20 @@ def register(sub):
     p.add_argument("--refine-renderer", choices=["mesh", "cones"], default="mesh",
                    help="renderer of the final refinement of every frame: the tool's exact meshes (default) or "
                         "the round cones fitted to them, which the search always uses (faster, less exact)")
-    p.add_argument("--smooth", type=int, default=SMOOTH_FRAMES, metavar="N",
+    p.add_argument("--smooth", type=int, default=None, metavar="N",
                    help="also write kinematics_smoothed.csv: each frame's state smoothed over the N frames around it "
-                        "(odd; default 5; 0: off). kinematics.csv keeps the per-frame estimates")
-    p.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=SMOOTH_METHOD, help=SMOOTH_HELP)
+                        "(odd; default 5, or the options file's smooth: window; 0: off). kinematics.csv keeps the "
+                        "per-frame estimates")
+    p.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=None, help=SMOOTH_HELP)
     p.add_argument("--config", metavar="FILE",
                    help="YAML or JSON file of tracker options (surgipose.track.TrackConfig fields; nested ones such "
-                        "as lm: {max_iters: 4} as nested mappings) over the defaults; `surgipose config` prints "
-                        "them all. The options that differ from the defaults go into summary.json")
+                        "as lm: {max_iters: 4} as nested mappings; the smoother's surgipose.smooth.SmoothConfig "
+                        "fields under smooth:, e.g. smooth: {information_scale: 0.5}) over the defaults; "
+                        "`surgipose config` prints them all. The options that differ from the defaults go into "
+                        "summary.json")
     p.set_defaults(func=run_track)
-    c = sub.add_parser("config", help="print the tracker's options (TrackConfig) with their defaults, as the YAML "
-                                      "`surgipose track --config FILE` reads")
+    c = sub.add_parser("config", help="print the tracker's options (TrackConfig, and the smoother's under smooth:) "
+                                      "with their defaults, as the YAML `surgipose track --config FILE` reads")
     c.add_argument("--config", metavar="FILE", help="print these options over the defaults instead (checks the file)")
     c.add_argument("--changed", action="store_true", help="only the options that differ from the defaults")
     c.set_defaults(func=run_config)
@@ -71,7 +74,7 @@ def register(sub):
     d.add_argument("--out", default="surgipose_demo")
     d.add_argument("--frames", type=int, default=30)
     d.add_argument("--trajectory", default="tissue_lift")
-    d.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=SMOOTH_METHOD, help=SMOOTH_HELP)
+    d.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=None, help=SMOOTH_HELP)
     d.add_argument("--config", metavar="FILE", help="tracker options, as `surgipose track --config`")
     d.set_defaults(func=run_demo)
 
@@ -167,21 +170,16 @@ def run_track(args):
     tqdm = partial(tqdm, disable=True) if getattr(args, "progress", True) is False else tqdm
 
     from ..camera_io import is_stereo, load_camera
-    from ..config import differences
     from ..errors import SurgiposeError
     from ..fileio import write_json
     from ..masks import MaskSource
-    from ..smooth import SmoothConfig
     from ..table import read_csv
-    from ..track import TrackConfig, track_frames
+    from ..track import track_frames
     from ..videoread import iter_frames, probe, stereo_half
 
-    smooth = getattr(args, "smooth", 0)
-    try:
-        smooth_cfg = (SmoothConfig(smooth, method=getattr(args, "smooth_method", SMOOTH_METHOD))
-                      if smooth else None)                            # checked before the long run
-    except ValueError as e:
-        raise SurgiposeError(f"--smooth {smooth}: {e} (0: off)") from None
+    # a bad options file or smoothing window stops before anything is read or written
+    cfg, smooth_file = track_options(getattr(args, "config", None))
+    smooth_cfg = smoother(smooth_file, getattr(args, "smooth", None), getattr(args, "smooth_method", None))
     side = getattr(args, "stereo", None)
     cam = load_camera(args.camera, camera=side if side and is_stereo(args.camera) else None,
                       rectified=getattr(args, "rectified", False))
@@ -207,13 +205,12 @@ def run_track(args):
         print(f"warning: {note}", file=sys.stderr)
     # the first mask read now: a folder that needs --mask-id (several ids) stops before any output is written
     masks.mask(next(i for i in masks.frames if info.n_frames <= 0 or i < info.n_frames))
-    cfg = track_config(getattr(args, "config", None))      # a bad file stops before anything is read or written
     model, renderer, fine, shaft_note = _shaft_tracker(args, masks, cam, info.n_frames, cfg)
     if shaft_note:
         print(f"warning: {shaft_note}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    changes = differences(cfg, TrackConfig())
+    changes = option_changes(cfg, smooth_file)
     if getattr(args, "resume", False):
         _warn_other_options(out / "options.json", changes)
     # a summary of an earlier run no longer describes the folder once this one starts (it is written again at
@@ -285,7 +282,7 @@ def run_track(args):
             bar.close()
             summary["seconds_information"] = t_info + time.perf_counter() - t1
         smooth_table(table, model, smooth_cfg, information).write_csv(out / "kinematics_smoothed.csv")
-        summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth,
+        summary["smoothed"] = {"file": str(out / "kinematics_smoothed.csv"), "window_frames": smooth_cfg.window,
                                "method": smooth_cfg.method, "jaw_window_frames": smooth_cfg.jaw_window}
     write_trajectory_plot(table, out / "trajectory.png")
     if not getattr(args, "no_overlay", False):
@@ -311,28 +308,69 @@ def _warn_other_options(options_path: Path, changes: dict):
               f"defaults, now {json.dumps(changes)}): the rows it wrote keep them", file=sys.stderr)
 
 
-def track_config(path):
-    """The tracker's options: :class:`surgipose.track.TrackConfig` read from the file ``path`` over its
-    defaults (:func:`surgipose.config.load_config`, which runs ``TrackConfig.check``), or the defaults
-    (``path`` None); a bad file: a one-line error naming it."""
-    from ..config import load_config
+def default_smoother():
+    """The smoother of kinematics_smoothed.csv when nothing sets it: :class:`surgipose.smooth.SmoothConfig`
+    over SMOOTH_FRAMES frames by the SMOOTH_METHOD method."""
+    from ..smooth import SmoothConfig
+
+    return SmoothConfig(SMOOTH_FRAMES, method=SMOOTH_METHOD)
+
+
+def track_options(path):
+    """The tracker's options and the smoother's: :class:`surgipose.track.TrackConfig` read from the file
+    ``path`` over its defaults, and the :class:`surgipose.smooth.SmoothConfig` of its ``smooth:`` section
+    over :func:`default_smoother` (:func:`surgipose.config.load_options`, which runs ``TrackConfig.check``),
+    or the defaults (``path`` None) -> (TrackConfig, SmoothConfig); a bad file: a one-line error naming it."""
+    from ..config import load_options
     from ..track import TrackConfig
 
-    return TrackConfig() if path is None else load_config(path, TrackConfig())
+    if path is None:
+        return TrackConfig(), default_smoother()
+    cfg, sections = load_options(path, TrackConfig(), {"smooth": default_smoother()})
+    return cfg, sections["smooth"]
+
+
+def option_changes(cfg, smooth) -> dict:
+    """What an options file changes (:func:`track_options`' pair): the TrackConfig fields that differ from
+    the defaults and, under "smooth", the smoother's (summary.json's ``config_changes``)."""
+    from ..config import differences
+    from ..track import TrackConfig
+
+    changes = differences(cfg, TrackConfig())
+    ds = differences(smooth, default_smoother())
+    if ds:
+        changes["smooth"] = ds
+    return changes
+
+
+def smoother(base, window: int | None, method: str | None):
+    """The smoother of kinematics_smoothed.csv: ``base`` (an options file's, :func:`track_options`) with
+    the command line's ``--smooth`` window and ``--smooth-method`` where given (None: the file's), or None
+    where the window is 0 (off); a bad window: a one-line error naming --smooth."""
+    from dataclasses import replace
+
+    from ..errors import SurgiposeError
+
+    if window == 0:
+        return None
+    try:
+        return replace(base, **({"window": window} if window is not None else {}),
+                       **({"method": method} if method is not None else {}))
+    except ValueError as e:
+        raise SurgiposeError(f"--smooth {window}: {e} (0: off)") from None
 
 
 def run_config(args):
-    from ..config import differences, dump_yaml
-    from ..track import TrackConfig
+    from ..config import dump_yaml
 
-    cfg = track_config(args.config)
+    cfg, smooth = track_options(args.config)
     if args.changed:
         import yaml
 
-        d = differences(cfg, TrackConfig())
+        d = option_changes(cfg, smooth)
         sys.stdout.write(yaml.safe_dump(d, sort_keys=False, default_flow_style=None) if d else "{}\n")
     else:
-        sys.stdout.write(dump_yaml(cfg, comments=True))
+        sys.stdout.write(dump_yaml(cfg, comments=True, sections={"smooth": smooth}))
     return 0
 
 
@@ -341,15 +379,15 @@ def run_demo(args):
     from ..synth.video import render_video
     from ..tool import builtin_lnd
 
-    track_config(getattr(args, "config", None))      # a bad options file stops before the video is rendered
+    track_options(getattr(args, "config", None))     # a bad options file stops before the video is rendered
     out = Path(args.out)
     model = builtin_lnd()
     print(f"rendering {args.frames} synthetic frames ({args.trajectory}, built-in LND, 640x480, fx=900) ...")
     paths = render_video(out / "synth", model, Camera.default(), args.trajectory, n_frames=args.frames, progress=True)
     run_track(argparse.Namespace(video=str(paths["video"]), camera=str(paths["camera"]), masks=str(paths["masks"]),
                                  tool="builtin", out=str(out / "track"), max_frames=None, resume=False,
-                                 no_overlay=False, refine_renderer="mesh", smooth=SMOOTH_FRAMES,
-                                 smooth_method=getattr(args, "smooth_method", SMOOTH_METHOD),
+                                 no_overlay=False, refine_renderer="mesh", smooth=None,
+                                 smooth_method=getattr(args, "smooth_method", None),
                                  config=getattr(args, "config", None)))
     try:
         from ..evaluate import evaluate
