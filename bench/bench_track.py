@@ -25,6 +25,7 @@ from surgipose.evaluate import evaluate, per_frame_errors, within_frames
 from surgipose.masks import MaskSource
 from surgipose.render.fit import get_primitives
 from surgipose.render.primitives import PrimitiveRenderer
+from surgipose.synth.scene import Lighting, Material
 from surgipose.synth.video import render_video
 from surgipose.table import read_csv
 from surgipose.tool import load_tool
@@ -38,6 +39,14 @@ from surgipose.videoread import iter_frames
 
 REPLAY = (Path(__file__).resolve().parents[2] / "shared/bench-data/jhu-kinematiccalibdvrk/derived"
           / "pitch_exp_traj_01_test_cropped__PSM2_measured_cp.csv")
+
+
+# render_video's appearance options by name (bench --appearance)
+APPEARANCES = {
+    "default": dict,
+    "other": lambda: dict(lighting=Lighting(position=(0.004, 0.003, 0.0), specular=1.0),
+                          material=Material(specular=1.0, shininess=0.9), colors={"shaft": (0.08, 0.08, 0.08)}),
+}
 
 
 def main():
@@ -67,6 +76,10 @@ def main():
     ap.add_argument("--save", type=Path, default=None,
                     help="keep each row's tables here: TRAJ_MASKS.csv (raw), TRAJ_gt.csv and, with the information "
                          "smoother, TRAJ_MASKS_information.npz (H, cost), to re-smooth or inspect without re-tracking")
+    ap.add_argument("--appearance", default="default", choices=sorted(APPEARANCES),
+                    help="how the videos look (the masks are the same): default, or 'other': a black shaft, the light "
+                         "5 mm off the lens, shinier metal (a check that the roll twin's colour cue is not tuned to "
+                         "the renderer's own colours)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the synthetic videos (their motion noise, masks, "
                     "scene): other seeds are other videos of the same trajectories")
     a = ap.parse_args()
@@ -99,7 +112,8 @@ def main():
                 if not rep.is_file():
                     print(f"{traj:>12} skipped: {rep} not available")
                     continue
-            paths = render_video(Path(tmp) / traj, model, cam, traj, n_frames=a.frames, seed=a.seed, replay_csv=rep)
+            paths = render_video(Path(tmp) / traj, model, cam, traj, n_frames=a.frames, seed=a.seed, replay_csv=rep,
+                                 **APPEARANCES[a.appearance]())
             gt = read_csv(paths["gt"])
             for mk in a.masks.split(","):
                 ms = MaskSource(Path(paths["video"]).parent / mk)

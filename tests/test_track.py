@@ -1663,10 +1663,11 @@ def test_twin_decision_compares_roll_families_each_at_its_best_state(monkeypatch
     assert decide(trk.TrackConfig())
 
 
-def test_twin_colour_error_fits_gain_and_offset_and_prefers_the_true_state(builtin_tool, video):
+def test_twin_colour_error_fits_gain_and_offset_per_part_and_prefers_the_true_state(builtin_tool, video):
     """The colour error of a state in the distal crop: the frame's brightness and contrast do not
-    matter (a gain and offset per channel are fitted: the error scales with the gain squared), and the
-    true state explains the frame better than one moved 1.5 mm across the shaft."""
+    matter (a gain and offset per part and channel are fitted: the error scales with the gain squared),
+    nor the parts' own colours, and the true state explains the frame better than one moved 1.5 mm
+    across the shaft."""
     from surgipose.masks import MaskSource
     from surgipose.render.mesh import MeshRenderer
     from surgipose.table import read_csv
@@ -1688,6 +1689,26 @@ def test_twin_colour_error_fits_gain_and_offset_and_prefers_the_true_state(built
         Tr = T.copy()
         Tr[:3, 3] += T[:3, :3] @ np.array([1.5e-3, 0.0, 0.0])        # 1.5 mm across the shaft: the render's
         assert twin_colour_error(fine, builtin_tool, cam, ms[i], img, Tr, q, 96) > 1.1 * e   # shading misplaced (1.2-1.3 x)
+    # the parts' own colours do not count, only their shading and where they meet: a frame that is the
+    # render itself, each part recoloured (a black shaft, a brighter wrist, darker jaws), is explained as
+    # well as the render as it is, far better than by the state moved 1.5 mm (one gain and offset for all
+    # the parts cannot undo that recolouring: 6 x the error of the render as it is)
+    from surgipose.render.base import RenderSettings
+
+    i = 10
+    T, q = gt.T_camera_shaft[i], gt.q[i]
+    o = fine.render(torch.as_tensor(T)[None], torch.as_tensor(q)[None], torch.as_tensor(cam.K)[None],
+                    (cam.height, cam.width), RenderSettings(want_rgb=True, want_parts=True, want_depth=False))
+    rgb, pa, al = o.rgb[0].numpy(), o.part_alpha[0].numpy(), o.alpha[0].numpy()
+    mask = al > 0.5
+    frame = lambda gains: (0.3 * (1 - al)[..., None] + sum(pa[k][..., None] * (g * rgb + c) for k, (g, c) in enumerate(gains)))
+    e0 = twin_colour_error(fine, builtin_tool, cam, mask, frame([(1, 0)] * 4), T, q, 96)
+    other = frame([(0.1, 0.02), (1.2, 0.0), (0.7, 0.1), (0.7, 0.1)])
+    e1 = twin_colour_error(fine, builtin_tool, cam, mask, other, T, q, 96)
+    Tr = T.copy()
+    Tr[:3, 3] += T[:3, :3] @ np.array([1.5e-3, 0.0, 0.0])
+    moved = twin_colour_error(fine, builtin_tool, cam, mask, other, Tr, q, 96)
+    assert e1 < 2 * e0 + 1e-6 and e1 < 0.2 * moved
 
 
 def test_read_ahead_keeps_order_raises_in_place_and_stops_its_thread():

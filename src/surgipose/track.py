@@ -1144,27 +1144,42 @@ def twin_colour_renderer(renderer, model):
     return renderer
 
 
+TWIN_COLOUR_PARTS = ("shaft", "wrist", "jaw_1", "jaw_2")    # the parts the roll twin's colour check fits apart
+
+
 def twin_colour_error(renderer, model, camera, mask, image, T, q, size: int = 256) -> float:
     """How badly the colour render of the state (``T``, ``q``) explains the frame's colour ``image``
     in the distal crop (``size`` px: the wrist and jaws, where a state and its roll twin differ): the
-    mean squared residual over the pixels (inside the image) both the mask and the render cover, after a gain and offset
-    per channel fitted by least squares (the renderer's albedo and headlight shading are not the
-    video's) -> float (inf without overlap)."""
+    mean squared residual over the pixels (inside the image) both the mask and the render cover, after a
+    gain and offset per part (:data:`TWIN_COLOUR_PARTS`, where the render puts it) and channel fitted by
+    least squares -> float (inf with under 16 such pixels).  The shading within each part and where the
+    render puts the parts' boundaries count, not the parts' colours: the renderer's albedos and headlight
+    are not the video's (a real LND's shaft is black, its wrist metal).  One gain and offset for all the
+    parts took the renderer's shaft-to-wrist contrast for evidence: dvrk_model noisy videos rendered with
+    a black shaft, a light 5 mm off the lens and shinier metal came out wholly the roll twin in 5 of 16
+    (seeds 1-4), against none as rendered by default; fitted per part, none of either (seeds 1-8:
+    1 of 32 with that rendering, none by default)."""
     from .render.base import RenderSettings
+    from .tool import PARTS
 
     o, K, _ = make_observation(camera, mask, image, distal_window(mask), size)
     out = renderer.render(torch.as_tensor(T, dtype=torch.float64)[None], torch.as_tensor(q, dtype=torch.float64)[None],
-                          K.double(), (size, size), RenderSettings(want_rgb=True, want_parts=False, want_depth=False))
+                          K.double(), (size, size), RenderSettings(want_rgb=True, want_parts=True, want_depth=False))
     sel = (o.mask.numpy() > 0.5) & (out.alpha[0].numpy() > 0.5) & (np.asarray(o.valid) > 0.5)   # (valid: inside the image)
-    if sel.sum() < 16:
-        return np.inf
-    a, b = out.rgb[0].numpy()[sel].reshape(-1, 3), o.rgb.numpy()[sel].reshape(-1, 3)
-    err = 0.0
-    for c in range(3):
-        A = np.stack([a[:, c], np.ones(len(a))], 1)
-        coef = np.linalg.lstsq(A, b[:, c], rcond=None)[0]
-        err += float(np.mean((A @ coef - b[:, c]) ** 2))
-    return err
+    rgb, obs, pa = out.rgb[0].numpy(), o.rgb.numpy(), out.part_alpha[0].numpy()
+    err, n = 0.0, 0
+    for part in TWIN_COLOUR_PARTS:
+        ps = sel & (pa[PARTS.index(part)] > 0.5)
+        if ps.sum() < 4:                 # (a gain and offset need a few pixels)
+            continue
+        a, b = rgb[ps].reshape(-1, 3), obs[ps].reshape(-1, 3)
+        A = np.stack([np.zeros(len(a)), np.ones(len(a))], 1)
+        for c in range(3):
+            A[:, 0] = a[:, c]
+            coef = np.linalg.lstsq(A, b[:, c], rcond=None)[0]
+            err += float(np.sum((A @ coef - b[:, c]) ** 2))
+        n += len(a)
+    return err / n if n >= 16 else np.inf
 
 
 def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mode, views=None):
