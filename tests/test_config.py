@@ -104,7 +104,9 @@ def test_an_options_files_smooth_section_sets_the_smoother_and_the_command_line_
                       ("smooth:\n  windw: 3\n", "smooth: unknown key 'windw' (SmoothConfig has no such field; "
                                                   "did you mean 'window'?)"),
                       ("smooth: 3\n", "smooth: expected a mapping of SmoothConfig fields, got 3"),
-                      ("smooth:\n  method: mean\n", "smooth: unknown smoothing method 'mean'")]:
+                      ("smooth:\n  method: mean\n", "smooth: unknown smoothing method 'mean'"),
+                      ("smoth:\n  window: 3\n", "unknown key 'smoth' (neither a TrackConfig field nor a section; "
+                                                 "did you mean 'smooth'?)")]:
         b = _write(tmp_path, text, "b.yaml")
         with pytest.raises(SurgiposeError) as e:
             track_options(b)

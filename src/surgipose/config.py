@@ -180,6 +180,12 @@ def load_options(path, default, sections: dict | None = None):
     if not isinstance(data, dict):
         raise SurgiposeError(f"{path}: expected a mapping of {type(default).__name__} fields, got {data!r}")
     data, extra = dict(data), {}
+    names = {f.name for f in dataclasses.fields(default)}
+    for key in data:                      # a misspelt section is named as such, not as a field
+        close = [] if key in names or key in (sections or {}) else difflib.get_close_matches(str(key), list(sections or {}), n=1)
+        if close:
+            raise SurgiposeError(f"{path}: unknown key '{key}' (neither a {type(default).__name__} field nor a "
+                                 f"section; did you mean '{close[0]}'?)")
     for key, d in (sections or {}).items():
         sub = data.pop(key, None)
         extra[key] = _checked(d if sub is None else apply_mapping(d, sub, f"{path}: {key}"), f"{path}: {key}")
