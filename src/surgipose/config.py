@@ -179,14 +179,14 @@ def load_options(path, default, sections: dict | None = None):
         data = {}
     if not isinstance(data, dict):
         raise SurgiposeError(f"{path}: expected a mapping of {type(default).__name__} fields, got {data!r}")
-    data, extra = dict(data), {}
-    names = {f.name for f in dataclasses.fields(default)}
+    data, extra, sections = dict(data), {}, sections or {}
+    names = {f.name for f in dataclasses.fields(default)} | set(sections)
     for key in data:                      # a misspelt section is named as such, not as a field
-        close = [] if key in names or key in (sections or {}) else difflib.get_close_matches(str(key), list(sections or {}), n=1)
+        close = [] if key in names else difflib.get_close_matches(str(key), list(sections), n=1)
         if close:
             raise SurgiposeError(f"{path}: unknown key '{key}' (neither a {type(default).__name__} field nor a "
                                  f"section; did you mean '{close[0]}'?)")
-    for key, d in (sections or {}).items():
+    for key, d in sections.items():
         sub = data.pop(key, None)
         extra[key] = _checked(d if sub is None else apply_mapping(d, sub, f"{path}: {key}"), f"{path}: {key}")
     return _checked(apply_mapping(default, data, str(path)), str(path)), extra

@@ -1144,14 +1144,11 @@ def twin_colour_renderer(renderer, model):
     return renderer
 
 
-TWIN_COLOUR_PARTS = ("shaft", "wrist", "jaw_1", "jaw_2")    # the parts the roll twin's colour check fits apart
-
-
 def twin_colour_error(renderer, model, camera, mask, image, T, q, size: int = 256) -> float:
     """How badly the colour render of the state (``T``, ``q``) explains the frame's colour ``image``
     in the distal crop (``size`` px: the wrist and jaws, where a state and its roll twin differ): the
     mean squared residual over the pixels (inside the image) both the mask and the render cover, after a
-    gain and offset per part (:data:`TWIN_COLOUR_PARTS`, where the render puts it) and channel fitted by
+    gain and offset per part (shaft, wrist, each jaw, where the render puts it) and channel fitted by
     least squares -> float (inf with under 16 such pixels).  The shading within each part and where the
     render puts the parts' boundaries count, not the parts' colours: the renderer's albedos and headlight
     are not the video's (a real LND's shaft is black, its wrist metal).  One gain and offset for all the
@@ -1160,7 +1157,6 @@ def twin_colour_error(renderer, model, camera, mask, image, T, q, size: int = 25
     (seeds 1-4), against none as rendered by default; fitted per part, none of either (seeds 1-8:
     1 of 32 with that rendering, none by default)."""
     from .render.base import RenderSettings
-    from .tool import PARTS
 
     o, K, _ = make_observation(camera, mask, image, distal_window(mask), size)
     out = renderer.render(torch.as_tensor(T, dtype=torch.float64)[None], torch.as_tensor(q, dtype=torch.float64)[None],
@@ -1168,8 +1164,8 @@ def twin_colour_error(renderer, model, camera, mask, image, T, q, size: int = 25
     sel = (o.mask.numpy() > 0.5) & (out.alpha[0].numpy() > 0.5) & (np.asarray(o.valid) > 0.5)   # (valid: inside the image)
     rgb, obs, pa = out.rgb[0].numpy(), o.rgb.numpy(), out.part_alpha[0].numpy()
     err, n = 0.0, 0
-    for part in TWIN_COLOUR_PARTS:
-        ps = sel & (pa[PARTS.index(part)] > 0.5)
+    for part_alpha in pa:                # (each part of surgipose.tool.PARTS)
+        ps = sel & (part_alpha > 0.5)
         if ps.sum() < 4:                 # (a gain and offset need a few pixels)
             continue
         a, b = rgb[ps].reshape(-1, 3), obs[ps].reshape(-1, 3)

@@ -31,6 +31,7 @@ REQUIRED = ("video", "camera", "masks", "out")
 PATHS = ("video", "camera", "masks", "out", "config")        # columns resolved against the manifest's folder
 STATUS_COLS = ("line", "video", "out", "status", "rows", "frames", "fps", "tracked", "reinitialised", "lost", "no_mask",
                "seconds", "message")
+INTERRUPTED = "stopped by the user (rerun the batch to resume)"
 TRUE, FALSE = ("1", "true", "yes", "y", "on"), ("0", "false", "no", "n", "off")
 
 
@@ -155,13 +156,10 @@ def _other_options(parser, argv: list, summary: Path) -> str:
     from ..errors import SurgiposeError
     from .track import option_changes, track_options
 
-    err = io.StringIO()
     try:
-        with contextlib.redirect_stderr(err):
-            args = parser.parse_args(argv)
-        now = json.loads(json.dumps(option_changes(*track_options(args.config))))
+        now = json.loads(json.dumps(option_changes(*track_options(_parse(parser, argv).config))))
         before = json.loads(summary.read_text()).get("config_changes")
-    except (SystemExit, SurgiposeError, OSError, ValueError, AttributeError):
+    except (SurgiposeError, OSError, ValueError, AttributeError):
         return ""
     if before is None or before == now:
         return ""
@@ -169,27 +167,36 @@ def _other_options(parser, argv: list, summary: Path) -> str:
 
 
 def _write_status(path: Path, records: list):
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, STATUS_COLS)
-        w.writeheader()
-        for r in records:
-            w.writerow({k: r.get(k, "") for k in STATUS_COLS})
-    os.replace(tmp, path)
+    """The rows' statuses as CSV at ``path``, atomically."""
+    from ..fileio import write_text
+
+    f = io.StringIO()
+    w = csv.DictWriter(f, STATUS_COLS)
+    w.writeheader()
+    for r in records:
+        w.writerow({k: r.get(k, "") for k in STATUS_COLS})
+    write_text(path, f.getvalue())
+
+
+def _parse(parser, argv: list):
+    """A row's ``surgipose track`` arguments parsed -> argparse namespace; a bad option: a SurgiposeError
+    with argparse's own message (not printed)."""
+    from ..errors import SurgiposeError
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return parser.parse_args(argv)
+    except SystemExit:
+        lines = [ln for ln in err.getvalue().splitlines() if "error:" in ln]
+        raise SurgiposeError(lines[-1].split("error:", 1)[1].strip() if lines else "bad track options") from None
 
 
 def _track_row(parser, argv: list, progress: bool = True) -> dict:
     """One row tracked (its ``surgipose track`` output kept out of the batch's) -> its status fields."""
-    from ..errors import SurgiposeError
     from .track import run_track
 
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err):           # argparse's own message on a bad option
-            args = parser.parse_args(argv)
-    except SystemExit:
-        lines = [ln for ln in err.getvalue().splitlines() if "error:" in ln]
-        raise SurgiposeError(lines[-1].split("error:", 1)[1].strip() if lines else "bad track options") from None
+    args = _parse(parser, argv)
     args.progress = progress
     with contextlib.redirect_stdout(io.StringIO()):    # the summary JSON it prints is in summary.json
         run_track(args)
@@ -258,9 +265,9 @@ def run_batch(args):
     for k, (row, argv, rec) in enumerate(zip(rows, argvs, records)):
         out = Path(row["out"])
         if (out / "summary.json").is_file() and not args.force:
-            rec.update(status="skipped", message="done before (summary.json there; --force tracks it again)"
-                       + _other_options(parser, argv, out / "summary.json"))
-            if "other options" in rec["message"]:
+            other = _other_options(parser, argv, out / "summary.json")
+            rec.update(status="skipped", message="done before (summary.json there; --force tracks it again)" + other)
+            if other:
                 print(f"warning: {manifest}: line {row['_line']}: {rec['message']}", file=sys.stderr)
             continue
         if (out / "kinematics.csv").is_file() and not args.force:
@@ -284,7 +291,7 @@ def run_batch(args):
             try:
                 rec = run_row(argv, rows[k]["out"], parser=parser)
             except KeyboardInterrupt:
-                records[k].update(status="interrupted", message="stopped by the user (rerun the batch to resume)")
+                records[k].update(status="interrupted", message=INTERRUPTED)
                 _write_status(status, records)
                 raise
             finished(k, rec)
@@ -308,7 +315,7 @@ def run_batch(args):
                 proc.terminate()
             pool.shutdown(wait=False, cancel_futures=True)
             for k in set(futures.values()) - reported:
-                records[k].update(status="interrupted", message="stopped by the user (rerun the batch to resume)")
+                records[k].update(status="interrupted", message=INTERRUPTED)
             _write_status(status, records)
             raise
         pool.shutdown()
