@@ -33,7 +33,7 @@ from surgipose.render.mesh import MeshRenderer
 from surgipose.smooth import smooth_table
 from surgipose.commands.track import option_changes, smoother, track_options
 from surgipose.errors import SurgiposeError
-from surgipose.track import TrackConfig, track_frames, tracked_information
+from surgipose.track import TrackConfig, merge_passes, track_backward, track_frames, tracked_information
 from surgipose.videoread import iter_frames
 
 
@@ -60,6 +60,8 @@ def main():
                     help="paper: the seed's configuration (3x3x36 coarse, SSIM+MSE Adam, <= 10 iterations per frame)")
     ap.add_argument("--config", type=Path, default=None, metavar="FILE",
                     help="tracker options over the defaults, as `surgipose track --config FILE` (the lm method's rows)")
+    ap.add_argument("--two-pass", action="store_true",
+                    help="also track each video backward and merge (TrackConfig.backward_pass, `surgipose track --two-pass`)")
     ap.add_argument("--joint-prior", type=float, default=None,
                     help="LM joint prior weight (TrackConfig default when omitted; 0 turns it off)")
     ap.add_argument("--smooth", type=int, default=None,
@@ -98,6 +100,8 @@ def main():
         smooth_cfg = smoother(smooth_file, a.smooth, a.smooth_method)
     except SurgiposeError as e:
         raise SystemExit(f"bench_track: error: {e}") from None
+    if a.two_pass:
+        base.backward_pass = True
     if a.config is not None:
         print(f"tracker options {a.config}: {json.dumps(option_changes(base, smooth_file))} over the defaults")
     print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), seed {a.seed}, init={a.init}, per-frame method={a.method}, "
@@ -140,8 +144,20 @@ def main():
                 made = {} if smoothing and smooth_cfg.method == "information" else None
                 summ = track_frames(renderer, model, cam, frames, lambda i: ms[i], out, cfg, initial=prev,
                                     fine=fine, information=made)
-                dt = time.perf_counter() - t0 - summ["seconds_per_stage"].get("information", 0.0)
                 est = read_csv(out)
+                if cfg.backward_pass and est.valid.any():
+                    # the second pass, as `surgipose track --two-pass` runs it
+                    made_b = {} if made is not None else None
+                    sb = track_backward(renderer, model, cam, est, lambda i: ms[i], Path(tmp) / f"{traj}_{mk}_bw.csv",
+                                        cfg, fine=fine, information=made_b)
+                    summ["seconds_per_stage"]["information"] = (summ["seconds_per_stage"].get("information", 0.0)
+                                                                + sb["seconds_per_stage"].get("information", 0.0))
+                    est, taken = merge_passes(est, read_csv(Path(tmp) / f"{traj}_{mk}_bw.csv"), cfg.backward_tie)
+                    if made is not None:
+                        made = {int(f): (made_b if t else made)[int(f)] for f, t in zip(est.frame, taken)
+                                if int(f) in (made_b if t else made)}
+                    est.write_csv(out)
+                dt = time.perf_counter() - t0 - summ["seconds_per_stage"].get("information", 0.0)
                 sc = summ["status_counts"]
                 ms_frame = summ["ms_per_frame_median"]
                 runs, info = [(mk, est)], None

@@ -94,6 +94,26 @@ def test_a_row_done_before_with_other_options_is_skipped_with_a_warning(clip, tm
     assert (tmp_path / "o1" / "kinematics.csv").read_bytes() == before
 
 
+def test_a_two_pass_row_done_before_is_skipped_without_an_options_warning(clip, tmp_path, capsys):
+    """A row's two_pass cell is one of its options (summary.json's config_changes: backward_pass): the row
+    done with it is skipped next time without a warning that its options changed."""
+    import json
+
+    from surgipose.cli import main
+
+    (tmp_path / "v").symlink_to(clip / "v")
+    m = _manifest(tmp_path, "video,camera,masks,out,two_pass\nv/video.mp4,v/camera.yaml,v/masks,o1,true\n")
+    common = ["--", "--max-frames", "3", "--smooth", "0", "--no-overlay"]
+    assert main(["batch", str(m)] + common) == 0
+    assert json.loads((tmp_path / "o1" / "summary.json").read_text())["config_changes"] == {"backward_pass": True}
+    assert (tmp_path / "o1" / "kinematics_backward.csv").is_file()
+    capsys.readouterr()
+    assert main(["batch", str(m)] + common) == 0
+    st = _status(tmp_path / "m_status.csv")
+    assert st[0]["status"] == "skipped" and "other options" not in st[0]["message"]
+    assert "warning" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("text, msg", [
     ("video,camera,out\na,b,c\n", "has no column masks"),
     ("video,camera,masks,out,bogus\n", "unknown column 'bogus' (not a surgipose track option"),

@@ -1008,6 +1008,108 @@ def test_frames_after_a_reinitialisation_are_fitted_again_backward(tmp_path, bui
         assert s["backfilled_rows"] == 0 and err[0] > 1.5
 
 
+def test_track_backward_tracks_from_the_last_estimate_to_the_first_frame_and_resumes(tmp_path, builtin_tool, video):
+    """The backward pass continues from the forward table's last estimate (frame 10; frame 11 has no mask)
+    to frame 0, writes its rows as it goes, frame 9 first with the frames' own numbers, keys the
+    information by them, follows the tool, and a resume continues after its last complete row."""
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.track import TrackConfig, track_backward
+
+    cam, paths = video
+    gt, _ = _run(builtin_tool, cam, paths, tmp_path / "f.csv", drop=(11,), stop=12)
+    fw = read_csv(tmp_path / "f.csv")
+    assert list(fw.extras["status"][-1:]) == ["no_mask"]
+    ms = MaskSource(paths["masks"])
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = TrackConfig(twin_frames=0)
+    info = {}
+    s = track_backward(r, builtin_tool, cam, fw, lambda i: ms[i], tmp_path / "b.csv", cfg, information=info)
+    bw = read_csv(tmp_path / "b.csv")
+    assert list(bw.frame) == list(range(9, -1, -1)) and s["frames"] == 10
+    assert sorted(info) == list(range(10))
+    assert set(bw.extras["status"]) == {"tracked"}
+    err = np.linalg.norm(bw.T_camera_tooltip[:, :3, 3] - gt.T_camera_tooltip[9::-1, :3, 3], axis=1) * 1e3
+    assert err.max() < 1.5
+    np.testing.assert_allclose(bw.time_s, gt.time_s[9::-1])
+    lines = (tmp_path / "b.csv").read_text().splitlines()
+    (tmp_path / "b.csv").write_text("\n".join(lines[:6]) + "\n5,0.1,0.01")      # 5 rows and a partial one
+    s2 = track_backward(r, builtin_tool, cam, fw, lambda i: ms[i], tmp_path / "b.csv", cfg, resume=True)
+    assert s2["frames"] == 5 and list(read_csv(tmp_path / "b.csv").frame) == list(range(9, -1, -1))
+    with pytest.raises(ValueError, match="no estimate"):
+        fw.extras["status"][:] = "no_mask"
+        track_backward(r, builtin_tool, cam, fw, lambda i: ms[i], tmp_path / "c.csv", cfg)
+
+
+def test_merge_passes_keeps_the_better_fitting_row_but_not_the_roll_twin(builtin_tool):
+    """A backward row replaces the forward one where it costs under tie x as much (or the forward frame
+    has no estimate), unless it is the forward state rolled 180 deg about the shaft; a replaced row with
+    a forward estimate keeps the forward status."""
+    from runs_helpers import make_table, smooth_trajectory
+
+    from surgipose.geometry import rotvec_to_matrix
+    from surgipose.table import KinematicsTable
+    from surgipose.track import merge_passes
+
+    fw = make_table(builtin_tool, 7, seed=1, status=["reinitialised"] + ["tracked"] * 3 + ["lost", "tracked", "tracked"])
+    fw.extras["loss"] = np.array([1.0, 1.0, 1.0, 1.0, np.nan, 1.0, 1.0])
+    T = fw.T_camera_shaft.copy()
+    _, T_b, q_b = smooth_trajectory(7, seed=2)
+    T_b[3] = T[3].copy()
+    T_b[3, :3, :3] = T[3, :3, :3] @ rotvec_to_matrix([0.0, 0.0, np.pi])       # the twin's roll
+    keep = [0, 1, 2, 3, 4, 5]                                                   # frame 6 not tracked backward
+    bw = KinematicsTable.from_states(builtin_tool, np.arange(6)[::-1], fw.time_s[keep][::-1], T_b[keep][::-1],
+                                     q_b[keep][::-1], {"status": np.array(["tracked"] * 6, dtype=object),
+                                                       "loss": np.array([0.5, 1.04, 1.2, 0.5, 0.5, 0.5])[::-1]})
+    out, taken = merge_passes(fw, bw, tie=1.05)
+    # frame: 0 cheaper, 1 within the tie, 2 dearer, 3 twin, 4 forward lost, 5 cheaper, 6 forward only
+    assert taken.tolist() == [True, True, False, False, True, True, False]
+    assert out.extras["status"].tolist() == ["reinitialised", "tracked", "tracked", "tracked", "tracked", "tracked",
+                                             "tracked"]
+    np.testing.assert_allclose(out.extras["loss"], [0.5, 1.04, 1.0, 1.0, 0.5, 0.5, 1.0])
+    for i in range(7):
+        src = (T_b[i], q_b[i]) if taken[i] else (fw.T_camera_shaft[i], fw.q[i])
+        np.testing.assert_allclose(out.T_camera_shaft[i], src[0])
+        np.testing.assert_allclose(out.q[i], src[1])
+        np.testing.assert_allclose(out.T_camera_tooltip[i], src[0] @ builtin_tool.tooltip_numpy(src[1]), atol=1e-12)
+    assert out.valid.all() and not fw.valid[4]
+    assert merge_passes(fw, bw, tie=0.4)[1].tolist() == [False, False, False, False, True, False, False]
+
+
+def test_track_cli_two_pass_writes_both_passes_and_their_merge(tmp_path, video):
+    """--two-pass: kinematics_forward.csv and kinematics_backward.csv hold each pass's rows, kinematics.csv
+    each frame's row of one of them (summary.json counts the backward ones); a resumed run that tracks
+    further forward starts its backward pass over from the new last frame."""
+    import json
+
+    from surgipose.cli import main
+    from surgipose.table import read_csv
+
+    cam, paths = video
+    out = tmp_path / "o"
+    args = ["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(paths["masks"]),
+            "--out", str(out), "--no-overlay", "--two-pass"]
+    assert main(args + ["--max-frames", "8"]) == 0
+    assert list(read_csv(out / "kinematics_backward.csv").frame) == list(range(6, -1, -1))
+    assert main(args + ["--max-frames", "14", "--resume"]) == 0
+    fw, bw, k = (read_csv(out / f"kinematics{n}.csv") for n in ("_forward", "_backward", ""))
+    assert list(fw.frame) == list(range(14)) and list(k.frame) == list(range(14))
+    assert list(bw.frame) == list(range(12, -1, -1))
+    bwf = {int(f): i for i, f in enumerate(bw.frame)}
+    from_bw = 0
+    for i in range(14):
+        same_f = np.allclose(k.T_camera_tooltip[i], fw.T_camera_tooltip[i])
+        same_b = i in bwf and np.allclose(k.T_camera_tooltip[i], bw.T_camera_tooltip[bwf[i]])
+        assert same_f or same_b
+        from_bw += same_b and not same_f
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["backward"]["frames"] == 13 and summary["backward"]["rows_taken"] >= from_bw
+    assert json.loads((out / "options.json").read_text())["config_changes"] == {"backward_pass": True}
+    assert (out / "kinematics_smoothed.csv").is_file()
+
+
 def test_frames_without_rgb_when_nothing_reads_colour(video):
     from dataclasses import replace
 

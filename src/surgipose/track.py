@@ -127,6 +127,16 @@ class TrackConfig:
                                        # own: a fresh start may sit on a near tie of the silhouette (shaft inclination
                                        # against wrist pitch) that the later motion broke (0: off)
     backfill_tie: float = 1.1
+    backward_pass: bool = False        # after the last frame, the video is tracked again from its end to its start
+                                       # (track_backward, from the last estimate), and each frame keeps the backward
+                                       # fit where it costs under backward_tie x the forward one's and is not its roll
+                                       # twin (merge_passes): a stretch that followed a wrong basin until a later
+                                       # search found the right one is fitted again from that side (`track
+                                       # --two-pass`).  Noisy 60-frame bench rows, seeds 1-8, mean within 5 mm / 5 deg
+                                       # raw (smoothed): dvrk_model 0.831 -> 0.870 (0.867 -> 0.917), built-in 0.899 ->
+                                       # 0.914 (0.914 -> 0.927); 1200-frame noisy dvrk_model videos 0.700 -> 0.782
+                                       # (0.727 -> 0.830) and 0.874 -> 0.912 (0.892 -> 0.936), at 0.5-0.6x the fps
+    backward_tie: float = 1.05
     second_start: bool = True          # a frame right after a suspect one also starts from the good state before it
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
                                        # mask, and a good frame before them, waits for the next frame before the
@@ -204,6 +214,11 @@ class TrackConfig:
         if self.fine_mode not in ("auto", "hybrid", "exact"):
             raise ValueError(f"unknown fine_mode '{self.fine_mode}' (auto | hybrid | exact)")
         _check_exact(self)
+        if self.backward_tie <= 0:
+            raise ValueError(f"backward_tie must be > 0 (got {self.backward_tie})")
+        if self.backward_pass and self.needs_rgb:
+            raise ValueError("backward_pass tracks the masks without the video's colour: it needs the silhouette "
+                             "LM (method: lm, no colour terms)")
         for name in ("noisy_jaw_lines", "twin_margin", "twin_max_frames"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (got {getattr(self, name)})")
@@ -223,7 +238,8 @@ QUALITY_COLS = ["status", "loss", "iou", "iterations", "ms", *SD_COLS]
 
 
 def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: TrackConfig | None = None,
-                 resume: bool = False, progress=None, initial=None, fine=None, information: dict | None = None):
+                 resume: bool = False, progress=None, initial=None, fine=None, information: dict | None = None,
+                 reverse_from: int | None = None, follows: tuple | None = None):
     """``frames``: iterable of (index, rgb or None, time_s); ``masks``: callable index -> bool mask or None.
     Returns a summary dict; rows are appended to ``out_csv`` as they are produced.
 
@@ -235,9 +251,22 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     ``fine`` (optional), e.g. the exact-mesh renderer: every estimate (tracked, joint re-check, coarse)
     ends with an LM through it, and its cost is the one reported and compared (``TrackConfig.fine_mode``).
     The search renderer (``renderer``) scores hypotheses and, where it is exact enough, gives the
-    per-frame LM the wide basin of its soft edges."""
+    per-frame LM the wide basin of its soft edges.
+
+    ``reverse_from`` (:func:`track_backward`): ``frames`` come in descending order, none after this frame.
+    Inside, frame ``f`` is tracked as position ``reverse_from - f`` (every "frames since" counts forward);
+    the rows, ``information`` and a resume use the frames' own numbers.
+
+    ``follows`` (frame, costs): ``initial`` is that frame's tracked state (the frame before the first
+    of ``frames`` in tracking order) and ``costs`` its track's last fit costs: the first frame continues
+    that track (its priors and search schedule) instead of starting afresh."""
     cfg = cfg or TrackConfig()
     cfg.check()                          # before the first frame's search, not on the frame after it
+    own = lambda k: k                    # a position of the loop -> the frame's own number (and back)
+    if reverse_from is not None:
+        own = lambda k, r0=int(reverse_from): r0 - k
+        frames = ((own(i), rgb, t) for i, rgb, t in frames)
+        masks = (lambda m: lambda k: m(own(k)))(masks)
     mode = None
     if fine is not None and cfg.method == "lm":
         mode = cfg.fine_mode
@@ -250,7 +279,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     if resume and out_csv.is_file():
         truncate_incomplete(out_csv)
         old = read_csv(out_csv)
-        done = set(int(f) for f in old.frame)
+        done = set(own(int(f)) for f in old.frame)
         ok = [i for i in range(len(old)) if np.isfinite(old.T_camera_shaft[i]).all()]
         if ok:
             prev = (old.T_camera_shaft[ok[-1]], old.q[ok[-1]])
@@ -266,6 +295,10 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     search = None        # "exact" mode: the search model's own state at prev_ok
     recent = []          # costs of the last tracked frames (what this video's fits usually cost)
     last_coarse = last_joint = last_init = -10**9
+    if follows is not None and prev is initial and initial is not None:
+        # (not after a resume that found rows: it follows its own last row)
+        prev_ok = last_joint = last_coarse = (int(reverse_from) - follows[0]) if reverse_from is not None else follows[0]
+        recent = [float(c) for c in follows[1]][-15:]
     confirm_at = set()   # frames where a costly re-initialisation is searched again (TrackConfig.confirm_after)
     recheck_gap = cfg.recheck_every
     joint_gap = cfg.joint_recheck_every
@@ -309,13 +342,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     Hc = view_information(final, *r["_state"], *r["_views"][:2], cfg.exact_lm.render.sigma_px,
                                           cfg.exact_lm.render.depth_tau, cfg.information_offset)
                     if information is not None:
-                        information[r["frame"]] = Hc
+                        information[own(r["frame"])] = Hc
                     if cfg.report_sd:
                         r.update(zip(SD_COLS, information_sd(model, *r["_state"], *Hc)))
             stage["information"] += time.perf_counter() - ti
         tw = time.perf_counter()
         for r in pending:
-            writer.write_row(r)
+            writer.write_row(dict(r, frame=own(r["frame"])))
         pending = []
         stage["write"] += time.perf_counter() - tw
 
@@ -534,7 +567,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
         flush()                          # undecided twin or backfill at the end: the track's own rows
     finally:
         for r in pending:                # interrupted: what was held is written as it is
-            writer.write_row(r)
+            writer.write_row(dict(r, frame=own(r["frame"])))
         writer.close()
     n = int(sum(stats.values()))
     checks = {"run": int(stage.pop("n_joint_checks", 0)), "kept": int(stage.pop("n_joint_kept", 0))}
@@ -562,6 +595,65 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 
 
 _END = object()
+
+
+def track_backward(renderer, model, camera: Camera, forward: KinematicsTable, masks, out_csv,
+                   cfg: TrackConfig | None = None, resume: bool = False, progress=None, fine=None,
+                   information: dict | None = None) -> dict:
+    """The frames of ``forward`` (a :func:`track_frames` table) tracked again from its last estimate back to
+    its first frame, from that estimate's state (``TrackConfig.backward_pass``).  Rows go to ``out_csv``
+    as they are made, in the order tracked (last frame first), with the frames' own numbers; ``resume``,
+    ``information`` and the summary are :func:`track_frames`' own.  The masks only: a re-initialisation
+    on the way decides its roll twin by the silhouette (:func:`merge_passes` keeps the forward pass's
+    roll where the two differ).  The last estimate's own frame is not fitted again (the backward pass
+    continues its track: no search on the first frame), nor are the frames after it."""
+    cfg = cfg or TrackConfig()
+    ok = np.flatnonzero(forward.valid)
+    if not len(ok):
+        raise ValueError(f"{forward.source or 'table'}: no estimate to track backward from")
+    if np.any(np.diff(forward.frame) <= 0):
+        raise ValueError(f"{forward.source or 'table'}: rows must be in frame order to be tracked backward")
+    last = int(ok[-1])
+    st = forward.extras.get("status")
+    costs = [float(forward.extras["loss"][k]) for k in ok[-15:] if st is None or st[k] == "tracked"] \
+        if "loss" in forward.extras else []
+    frames = ((int(forward.frame[k]), None, float(forward.time_s[k])) for k in range(last - 1, -1, -1))
+    return track_frames(renderer, model, camera, frames, masks, out_csv, cfg, resume=resume, progress=progress,
+                        initial=(forward.T_camera_shaft[last], forward.q[last]), fine=fine,
+                        information=information, reverse_from=int(forward.frame[last]),
+                        follows=(int(forward.frame[last]), costs))
+
+
+def merge_passes(forward: KinematicsTable, backward: KinematicsTable, tie: float = 1.05
+                 ) -> tuple[KinematicsTable, np.ndarray]:
+    """-> (table, taken): ``forward``'s rows, each replaced by ``backward``'s row of its frame (a
+    :func:`track_backward` table) where that one costs (``loss``) under ``tie`` x the forward row's (or
+    the forward row has no estimate) and is not its 180-degree roll twin (shaft rolls more than 90 deg
+    apart: the forward pass decided the twin, with the colour where it had it).  A taken row keeps the
+    forward row's status where that one had an estimate (a re-initialisation still starts a smoothing
+    segment) and the backward row's where not.  ``taken``: bool per row of the result."""
+    at = {int(f): k for k, f in enumerate(backward.frame)}
+    T, q, T_tip = forward.T_camera_shaft.copy(), forward.q.copy(), forward.T_camera_tooltip.copy()
+    extras = {c: np.array(v, copy=True) for c, v in forward.extras.items()}
+    fv, bv = forward.valid, backward.valid
+    lf = np.asarray(forward.extras["loss"], dtype=float)
+    lb = np.asarray(backward.extras["loss"], dtype=float)
+    taken = np.zeros(len(forward), bool)
+    for i, f in enumerate(forward.frame):
+        k = at.get(int(f))
+        if k is None or not bv[k]:
+            continue
+        if fv[i]:
+            if not lb[k] < tie * lf[i]:
+                continue
+            R = forward.T_camera_shaft[i, :3, :3].T @ backward.T_camera_shaft[k, :3, :3]
+            if abs(np.arctan2(R[1, 0], R[0, 0])) > np.pi / 2:
+                continue             # the roll twin
+        T[i], q[i], T_tip[i], taken[i] = backward.T_camera_shaft[k], backward.q[k], backward.T_camera_tooltip[k], True
+        for c in extras:
+            if c in backward.extras and not (c == "status" and fv[i]):
+                extras[c][i] = backward.extras[c][k]
+    return KinematicsTable(forward.frame.copy(), forward.time_s.copy(), T, q, T_tip, extras, forward.source), taken
 
 
 class _Raised:

@@ -154,10 +154,10 @@ def _other_options(parser, argv: list, summary: Path) -> str:
     """For a row done before: "" where its summary.json's ``config_changes`` are what the row's options file
     changes now (or either cannot be told), else a note of both (the row is still skipped)."""
     from ..errors import SurgiposeError
-    from .track import option_changes, track_options
+    from .track import option_changes, run_options
 
     try:
-        now = json.loads(json.dumps(option_changes(*track_options(_parse(parser, argv).config))))
+        now = json.loads(json.dumps(option_changes(*run_options(_parse(parser, argv)))))
         before = json.loads(summary.read_text()).get("config_changes")
     except (SurgiposeError, OSError, ValueError, AttributeError):
         return ""

@@ -19,6 +19,11 @@ SMOOTH_HELP = ("information (default): the running median of --smooth N frames, 
                "5-frame median (rounds fast turns; e.g. --smooth 11 --smooth-method local)")
 
 
+TWO_PASS_HELP = ("track the video a second time, from its last frame back to its first, and keep each frame's "
+                 "better-fitting estimate (TrackConfig.backward_pass; twice the fits): kinematics_forward.csv and "
+                 "kinematics_backward.csv hold each pass's rows, kinematics.csv the merge")
+
+
 def register(sub):
     p = sub.add_parser("track", help="track a tool through a video: VIDEO --camera CAM.yaml --masks DIR --out DIR")
     p.add_argument("video")
@@ -58,6 +63,7 @@ def register(sub):
                         "(odd; default 5, or the options file's smooth: window; 0: off). kinematics.csv keeps the "
                         "per-frame estimates")
     p.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=None, help=SMOOTH_HELP)
+    p.add_argument("--two-pass", action="store_true", help=TWO_PASS_HELP)
     p.add_argument("--config", metavar="FILE",
                    help="YAML or JSON file of tracker options (surgipose.track.TrackConfig fields; nested ones such "
                         "as lm: {max_iters: 4} as nested mappings; the smoother's surgipose.smooth.SmoothConfig "
@@ -75,6 +81,7 @@ def register(sub):
     d.add_argument("--frames", type=int, default=30)
     d.add_argument("--trajectory", default="tissue_lift")
     d.add_argument("--smooth-method", choices=SMOOTH_METHODS, default=None, help=SMOOTH_HELP)
+    d.add_argument("--two-pass", action="store_true", help=TWO_PASS_HELP)
     d.add_argument("--config", metavar="FILE", help="tracker options, as `surgipose track --config`")
     d.set_defaults(func=run_demo)
 
@@ -178,7 +185,7 @@ def run_track(args):
     from ..videoread import iter_frames, probe, stereo_half
 
     # a bad options file or smoothing window stops before anything is read or written
-    cfg, smooth_file = track_options(getattr(args, "config", None))
+    cfg, smooth_file = run_options(args)
     smooth_cfg = smoother(smooth_file, getattr(args, "smooth", None), getattr(args, "smooth_method", None))
     side = getattr(args, "stereo", None)
     cam = load_camera(args.camera, camera=side if side and is_stereo(args.camera) else None,
@@ -227,12 +234,17 @@ def run_track(args):
     rgb = True if cfg.needs_rgb else ("lazy" if cfg.twin_rgb else False)
     # the information smoother's input, made by the tracker from its own crops as it writes each row
     info = {} if smooth_cfg is not None and smooth_cfg.window > 1 and smooth_cfg.method == "information" else None
+    # two passes: each pass's rows in its own file as they are made (a resume continues either), the merge in
+    # kinematics.csv at the end
+    first = out / ("kinematics_forward.csv" if cfg.backward_pass else "kinematics.csv")
     summary = track_frames(renderer, model, cam.undistorted(),
                            ((i, _undistorted_image(cam, f), t) for i, f, t in iter_frames(args.video, 0, args.max_frames, rgb=rgb, region=region)),
                            lambda i: _undistorted_mask(cam, masks[i]),
-                           out / "kinematics.csv", cfg, resume=args.resume, progress=bar, fine=fine,
+                           first, cfg, resume=args.resume, progress=bar, fine=fine,
                            information=info)
     bar.close()
+    if cfg.backward_pass:
+        info = _backward_pass(args, out, first, renderer, model, fine, cam, masks, cfg, info, summary, tqdm)
     # the tracking stages (decode ... write); the smoother's information is timed on its own
     t_info = summary["seconds_per_stage"].get("information", 0.0)
     summary.update(video=str(Path(args.video).resolve()), camera=str(args.camera), tool=model.name,
@@ -242,7 +254,7 @@ def run_track(args):
                    config_changes=changes,
                    seconds_tracking=time.perf_counter() - t0 - t_info)
     expected = min(n, args.max_frames) if n and args.max_frames else n
-    done = len(read_csv(out / "kinematics.csv")) if (out / "kinematics.csv").is_file() else 0
+    done = len(read_csv(first)) if first.is_file() else 0
     if expected and done < expected:
         print(f"warning: {args.video}: the video ended after {done} of {expected} frames (truncated?); "
               f"the frames read are in {out / 'kinematics.csv'}")
@@ -296,6 +308,48 @@ def run_track(args):
     return 0
 
 
+def _backward_pass(args, out: Path, first: Path, renderer, model, fine, cam, masks, cfg, info, summary, tqdm):
+    """``TrackConfig.backward_pass``: the forward pass's table (``first``) tracked again backward into
+    kinematics_backward.csv, both merged into kinematics.csv (atomically).  Adds ``summary["backward"]``
+    and the backward pass's seconds to ``summary["seconds_per_stage"]`` ("backward_*"); -> the merged
+    table's information for the smoother (None where ``info`` is None)."""
+    import numpy as np
+
+    from ..table import read_csv
+    from ..track import merge_passes, track_backward
+
+    t0 = time.perf_counter()
+    forward = read_csv(first)
+    if not forward.valid.any():
+        forward.write_csv(out / "kinematics.csv")
+        summary["backward"] = {"frames": 0, "rows_taken": 0, "note": "no estimate to track backward from"}
+        return info
+    path = out / "kinematics_backward.csv"
+    last = int(np.flatnonzero(forward.valid)[-1])        # the backward pass starts at the frame before it
+    resume = bool(getattr(args, "resume", False)) and path.is_file() and last > 0
+    if resume:
+        # a backward pass of an earlier run that started elsewhere (the forward pass went on since) starts over
+        old = read_csv(path) if path.stat().st_size else None
+        resume = old is not None and len(old) > 0 and int(old.frame[0]) == int(forward.frame[last - 1])
+    known = {} if info is not None else None
+    bar = tqdm(total=last, unit="frame", desc="backward")
+    sb = track_backward(renderer, model, cam.undistorted(), forward, lambda i: _undistorted_mask(cam, masks[i]),
+                        path, cfg, resume=resume, progress=bar, fine=fine, information=known)
+    bar.close()
+    table, taken = merge_passes(forward, read_csv(path), cfg.backward_tie)
+    table.write_csv(out / "kinematics.csv")
+    for k, v in sb["seconds_per_stage"].items():
+        summary["seconds_per_stage"][f"backward_{k}"] = v
+    summary["backward"] = {"frames": sb["frames"], "status_counts": sb["status_counts"],
+                           "rows_taken": int(taken.sum()), "tie": cfg.backward_tie,
+                           "seconds": round(time.perf_counter() - t0, 3),
+                           "files": [str(first), str(path)]}
+    if info is None:
+        return None
+    return {int(f): (known if t else info)[int(f)] for f, t in zip(table.frame, taken)
+            if int(f) in (known if t else info)}
+
+
 def _warn_other_options(options_path: Path, changes: dict):
     """A resumed run whose tracker options differ from the run before it (its ``options.json``, written
     when that run started): a warning (the rows already written keep the earlier options)."""
@@ -328,6 +382,15 @@ def track_options(path):
         return TrackConfig(), default_smoother()
     cfg, sections = load_options(path, TrackConfig(), {"smooth": default_smoother()})
     return cfg, sections["smooth"]
+
+
+def run_options(args):
+    """A ``surgipose track`` run's tracker options: its options file's (:func:`track_options`) with
+    ``--two-pass`` over them -> (TrackConfig, the file's smooth section or None)."""
+    cfg, smooth_file = track_options(getattr(args, "config", None))
+    if getattr(args, "two_pass", False):
+        cfg.backward_pass = True
+    return cfg, smooth_file
 
 
 def option_changes(cfg, smooth) -> dict:
@@ -388,7 +451,7 @@ def run_demo(args):
                                  tool="builtin", out=str(out / "track"), max_frames=None, resume=False,
                                  no_overlay=False, refine_renderer="mesh", smooth=None,
                                  smooth_method=getattr(args, "smooth_method", None),
-                                 config=getattr(args, "config", None)))
+                                 config=getattr(args, "config", None), two_pass=getattr(args, "two_pass", False)))
     try:
         from ..evaluate import evaluate
         from ..table import read_csv
