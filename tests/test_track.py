@@ -1078,7 +1078,7 @@ def test_merge_passes_keeps_the_better_fitting_row_but_not_the_roll_twin(builtin
     assert merge_passes(fw, bw, tie=0.4)[1].tolist() == [False, False, False, False, True, False, False]
 
 
-def test_track_cli_two_pass_writes_both_passes_and_their_merge(tmp_path, video):
+def test_track_cli_two_pass_writes_both_passes_and_their_merge(tmp_path, video, monkeypatch):
     """--two-pass: kinematics_forward.csv and kinematics_backward.csv hold each pass's rows, kinematics.csv
     each frame's row of one of them (summary.json counts the backward ones); a resumed run that tracks
     further forward starts its backward pass over from the new last frame."""
@@ -1108,6 +1108,16 @@ def test_track_cli_two_pass_writes_both_passes_and_their_merge(tmp_path, video):
     assert summary["backward"]["frames"] == 13 and summary["backward"]["rows_taken"] >= from_bw
     assert json.loads((out / "options.json").read_text())["config_changes"] == {"backward_pass": True}
     assert (out / "kinematics_smoothed.csv").is_file()
+    # interrupted in the backward pass: the forward rows stand, an earlier run's kinematics.csv is gone
+    import surgipose.track as trk
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(trk, "track_backward", stop)
+    assert main(args + ["--max-frames", "5"]) == 130
+    assert not (out / "kinematics.csv").exists() and not (out / "summary.json").exists()
+    assert list(read_csv(out / "kinematics_forward.csv").frame) == list(range(5))
 
 
 def test_frames_without_rgb_when_nothing_reads_colour(video):

@@ -237,6 +237,9 @@ def run_track(args):
     # two passes: each pass's rows in its own file as they are made (a resume continues either), the merge in
     # kinematics.csv at the end
     first = out / ("kinematics_forward.csv" if cfg.backward_pass else "kinematics.csv")
+    if cfg.backward_pass and not args.resume:
+        # an earlier run's table is not this run's until the merge replaces it (an interruption leaves none)
+        (out / "kinematics.csv").unlink(missing_ok=True)
     summary = track_frames(renderer, model, cam.undistorted(),
                            ((i, _undistorted_image(cam, f), t) for i, f, t in iter_frames(args.video, 0, args.max_frames, rgb=rgb, region=region)),
                            lambda i: _undistorted_mask(cam, masks[i]),
