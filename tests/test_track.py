@@ -164,7 +164,11 @@ def test_searches_back_off_while_no_tool_is_found(tmp_path, builtin_tool, video,
     assert summ["lost_unsearched"] == 0 and len(calls) == 13
 
 
-def test_track_cli_warns_when_most_frames_are_lost(tmp_path, video, monkeypatch, capsys):
+@pytest.mark.parametrize("two_pass", [False, True])
+def test_track_cli_warns_when_most_frames_are_lost(tmp_path, video, monkeypatch, capsys, two_pass):
+    """(--two-pass: no estimate to track backward from; kinematics.csv is the forward pass's rows.)"""
+    import json
+
     import cv2
 
     import surgipose.track as trk
@@ -182,9 +186,14 @@ def test_track_cli_warns_when_most_frames_are_lost(tmp_path, video, monkeypatch,
 
     monkeypatch.setattr(trk, "coarse_estimate", no_tool)
     assert main(["track", str(paths["video"]), "--camera", str(paths["camera"]), "--masks", str(tmp_path / "m"),
-                 "--out", str(tmp_path / "o"), "--no-overlay", "--max-frames", "6"]) == 0
+                 "--out", str(tmp_path / "o"), "--no-overlay", "--max-frames", "6"] + ["--two-pass"] * two_pass) == 0
     err = capsys.readouterr().err
     assert "warning: 6 of 6 frames with a mask are lost (no fit): is builtin the instrument" in err
+    from surgipose.table import read_csv
+
+    assert list(read_csv(tmp_path / "o" / "kinematics.csv").extras["status"]) == ["lost"] * 6
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary.get("backward", {}).get("note") == ("no estimate to track backward from" if two_pass else None)
 
 
 def test_track_resume_continues_after_last_row(tmp_path, builtin_tool, video):
