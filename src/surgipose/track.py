@@ -297,7 +297,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     last_coarse = last_joint = last_init = -10**9
     if follows is not None and prev is initial and initial is not None:
         # (not after a resume that found rows: it follows its own last row)
-        prev_ok = last_joint = last_coarse = (int(reverse_from) - follows[0]) if reverse_from is not None else follows[0]
+        prev_ok = last_joint = last_coarse = own(int(follows[0]))
         recent = [float(c) for c in follows[1]][-15:]
     confirm_at = set()   # frames where a costly re-initialisation is searched again (TrackConfig.confirm_after)
     recheck_gap = cfg.recheck_every
