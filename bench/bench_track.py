@@ -33,7 +33,7 @@ from surgipose.render.mesh import MeshRenderer
 from surgipose.smooth import smooth_table
 from surgipose.commands.track import option_changes, smoother, track_options
 from surgipose.errors import SurgiposeError
-from surgipose.track import TrackConfig, merge_passes, track_backward, track_frames, tracked_information
+from surgipose.track import TrackConfig, second_pass, track_frames, tracked_information
 from surgipose.videoread import iter_frames
 
 
@@ -147,15 +147,10 @@ def main():
                 est = read_csv(out)
                 if cfg.backward_pass and est.valid.any():
                     # the second pass, as `surgipose track --two-pass` runs it
-                    made_b = {} if made is not None else None
-                    sb = track_backward(renderer, model, cam, est, lambda i: ms[i], Path(tmp) / f"{traj}_{mk}_bw.csv",
-                                        cfg, fine=fine, information=made_b)
+                    est, sb, made = second_pass(renderer, model, cam, est, lambda i: ms[i],
+                                                Path(tmp) / f"{traj}_{mk}_bw.csv", cfg, fine=fine, information=made)
                     summ["seconds_per_stage"]["information"] = (summ["seconds_per_stage"].get("information", 0.0)
                                                                 + sb["seconds_per_stage"].get("information", 0.0))
-                    est, taken = merge_passes(est, read_csv(Path(tmp) / f"{traj}_{mk}_bw.csv"), cfg.backward_tie)
-                    if made is not None:
-                        made = {int(f): (made_b if t else made)[int(f)] for f, t in zip(est.frame, taken)
-                                if int(f) in (made_b if t else made)}
                     est.write_csv(out)
                 dt = time.perf_counter() - t0 - summ["seconds_per_stage"].get("information", 0.0)
                 sc = summ["status_counts"]

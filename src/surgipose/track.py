@@ -656,6 +656,29 @@ def merge_passes(forward: KinematicsTable, backward: KinematicsTable, tie: float
     return KinematicsTable(forward.frame.copy(), forward.time_s.copy(), T, q, T_tip, extras, forward.source), taken
 
 
+def second_pass(renderer, model, camera: Camera, forward: KinematicsTable, masks, out_csv,
+                cfg: TrackConfig | None = None, resume: bool = False, progress=None, fine=None,
+                information: dict | None = None) -> tuple[KinematicsTable, dict, dict | None]:
+    """``TrackConfig.backward_pass`` after the forward pass: :func:`track_backward` into ``out_csv``, then
+    :func:`merge_passes` with ``cfg.backward_tie`` -> (merged table, the backward pass's summary with
+    ``rows_taken``, the merged table's information: each row's from the pass it came from, where
+    ``information`` (the forward pass's, ``track_frames(information=...)``) is given, else None)."""
+    cfg = cfg or TrackConfig()
+    known = {} if information is not None else None
+    summary = track_backward(renderer, model, camera, forward, masks, out_csv, cfg, resume=resume,
+                             progress=progress, fine=fine, information=known)
+    table, taken = merge_passes(forward, read_csv(out_csv), cfg.backward_tie)
+    summary["rows_taken"] = int(taken.sum())
+    if information is None:
+        return table, summary, None
+    info = {}
+    for f, t in zip(table.frame, taken):
+        src = known if t else information
+        if int(f) in src:
+            info[int(f)] = src[int(f)]
+    return table, summary, info
+
+
 class _Raised:
     """An exception of :func:`read_ahead`'s thread, to be raised in the caller."""
 

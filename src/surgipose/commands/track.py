@@ -319,7 +319,7 @@ def _backward_pass(args, out: Path, first: Path, renderer, model, fine, cam, mas
     import numpy as np
 
     from ..table import read_csv
-    from ..track import merge_passes, track_backward
+    from ..track import second_pass
 
     t0 = time.perf_counter()
     forward = read_csv(first)
@@ -334,23 +334,19 @@ def _backward_pass(args, out: Path, first: Path, renderer, model, fine, cam, mas
         # a backward pass of an earlier run that started elsewhere (the forward pass went on since) starts over
         old = read_csv(path) if path.stat().st_size else None
         resume = old is not None and len(old) > 0 and int(old.frame[0]) == int(forward.frame[last - 1])
-    known = {} if info is not None else None
     bar = tqdm(total=last, unit="frame", desc="backward")
-    sb = track_backward(renderer, model, cam.undistorted(), forward, lambda i: _undistorted_mask(cam, masks[i]),
-                        path, cfg, resume=resume, progress=bar, fine=fine, information=known)
+    table, sb, info = second_pass(renderer, model, cam.undistorted(), forward,
+                                  lambda i: _undistorted_mask(cam, masks[i]), path, cfg, resume=resume, progress=bar,
+                                  fine=fine, information=info)
     bar.close()
-    table, taken = merge_passes(forward, read_csv(path), cfg.backward_tie)
     table.write_csv(out / "kinematics.csv")
     for k, v in sb["seconds_per_stage"].items():
         summary["seconds_per_stage"][f"backward_{k}"] = v
     summary["backward"] = {"frames": sb["frames"], "status_counts": sb["status_counts"],
-                           "rows_taken": int(taken.sum()), "tie": cfg.backward_tie,
+                           "rows_taken": sb["rows_taken"], "tie": cfg.backward_tie,
                            "seconds": round(time.perf_counter() - t0, 3),
                            "files": [str(first), str(path)]}
-    if info is None:
-        return None
-    return {int(f): (known if t else info)[int(f)] for f, t in zip(table.frame, taken)
-            if int(f) in (known if t else info)}
+    return info
 
 
 def _warn_other_options(options_path: Path, changes: dict):
