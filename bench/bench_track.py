@@ -76,7 +76,8 @@ def main():
                     "to the default one)")
     ap.add_argument("--fx", type=float, default=900.0, help="focal length in pixels (fy = fx, principal point at the centre)")
     ap.add_argument("--save", type=Path, default=None,
-                    help="keep each row's tables here: TRAJ_MASKS.csv (raw), TRAJ_gt.csv and, with the information "
+                    help="keep each row's tables here: TRAJ_MASKS.csv (raw; with --two-pass the merge, and each pass's rows in "
+                         "TRAJ_MASKS_forward.csv, TRAJ_MASKS_backward.csv), TRAJ_gt.csv and, with the information "
                          "smoother, TRAJ_MASKS_information.npz (H, cost), to re-smooth or inspect without re-tracking")
     ap.add_argument("--appearance", default="default", choices=sorted(APPEARANCES),
                     help="how the videos look (the masks are the same): default, or 'other': a black shaft, the light "
@@ -146,12 +147,17 @@ def main():
                                     fine=fine, information=made)
                 est = read_csv(out)
                 if cfg.backward_pass and est.valid.any():
+                    if a.save is not None:            # each pass's own rows beside the merge
+                        a.save.mkdir(parents=True, exist_ok=True)
+                        shutil.copyfile(out, a.save / f"{traj}_{mk}_forward.csv")
                     # the second pass, as `surgipose track --two-pass` runs it
                     est, sb, made = second_pass(renderer, model, cam, est, lambda i: ms[i],
                                                 Path(tmp) / f"{traj}_{mk}_bw.csv", cfg, fine=fine, information=made)
                     summ["seconds_per_stage"]["information"] = (summ["seconds_per_stage"].get("information", 0.0)
                                                                 + sb["seconds_per_stage"].get("information", 0.0))
                     est.write_csv(out)
+                    if a.save is not None:
+                        shutil.copyfile(Path(tmp) / f"{traj}_{mk}_bw.csv", a.save / f"{traj}_{mk}_backward.csv")
                 dt = time.perf_counter() - t0 - summ["seconds_per_stage"].get("information", 0.0)
                 sc = summ["status_counts"]
                 ms_frame = summ["ms_per_frame_median"]

@@ -1087,6 +1087,66 @@ def test_merge_passes_keeps_the_better_fitting_row_but_not_the_roll_twin(builtin
     assert merge_passes(fw, bw, tie=0.4)[1].tolist() == [False, False, False, False, True, False, False]
 
 
+def test_midpoint_rows_take_the_state_halfway_where_it_fits_as_well_but_not_across_twins(builtin_tool):
+    """Where the two passes sit on either side of the truth, the state halfway between them (geodesic
+    rotation, averaged position and joints) fits the mask better and replaces the merged row, with its own
+    loss, IoU and standard deviations; a midpoint that fits worse than tie x the better pass, a roll twin,
+    a frame without a mask or without a backward row, and backward_midpoint 0 leave the row as it was."""
+    from dataclasses import replace
+
+    from runs_helpers import smooth_trajectory
+
+    from surgipose.geometry import rotvec_to_matrix
+    from surgipose.joints import roll_twin
+    from surgipose.render.mesh import MeshRenderer
+    from surgipose.smooth import SD_COLS
+    from surgipose.table import KinematicsTable
+    from surgipose.track import TrackConfig, merge_passes, midpoint_rows, tracked_information
+
+    cam = Camera(np.array([[450.0, 0, 159.5], [0, 450.0, 119.5], [0, 0, 1]]), 320, 240)
+    _, T, q = smooth_trajectory(5)
+    r = MeshRenderer(builtin_tool)
+    masks = {i: r.render(torch.tensor(T[i])[None], torch.tensor(q[i])[None], torch.tensor(cam.K),
+                         (240, 320)).alpha[0].numpy() > 0.5 for i in range(4)}       # frame 4: no mask
+
+    def moved(i, s):         # the truth turned, shifted and its yaw changed by s x (2 deg, 0.3 mm, 4 deg)
+        Ti = T[i].copy()
+        Ti[:3, :3] = rotvec_to_matrix(s * np.radians([0.0, 2.0, 0.0])) @ Ti[:3, :3]
+        Ti[:3, 3] += s * np.array([3e-4, 0.0, 0.0])
+        return Ti, q[i] + s * np.radians([0.0, 4.0, 4.0])
+
+    Tf, qf, Tb, qb = T.copy(), q.copy(), T.copy(), q.copy()
+    (Tf[0], qf[0]), (Tb[0], qb[0]) = moved(0, 1.0), moved(0, -1.0)          # either side: halfway is the truth
+    Tb[1], qb[1] = moved(1, -6.0)                                           # forward right, backward far off
+    Tf[2], qf[2] = moved(2, 1.0)
+    Tb[2], qb[2] = roll_twin(*moved(2, -1.0))                               # the roll twin
+    (Tf[3], qf[3]), (Tb[3], qb[3]) = moved(3, 1.0), moved(3, -1.0)          # no backward row for frame 3
+    (Tf[4], qf[4]), (Tb[4], qb[4]) = moved(4, 1.0), moved(4, -1.0)          # no mask
+    ex = lambda n: {"status": np.array(["tracked"] * n, dtype=object), "loss": np.ones(n), "iou": np.zeros(n),
+                    **{c: np.zeros(n) for c in SD_COLS}}
+    fw = KinematicsTable.from_states(builtin_tool, np.arange(5), np.arange(5) / 30.0, Tf, qf, ex(5))
+    keep = [4, 2, 1, 0]
+    bw = KinematicsTable.from_states(builtin_tool, np.array(keep), np.arange(4) / 30.0, Tb[keep], qb[keep], ex(4))
+    merged, _ = merge_passes(fw, bw)
+    cfg = TrackConfig()
+    out, mid, info = midpoint_rows(r, builtin_tool, cam, fw, bw, merged, masks.get, cfg)
+    assert mid.tolist() == [True, False, False, False, False] and list(info) == [0]
+    np.testing.assert_allclose(out.T_camera_shaft[0], T[0], atol=1e-9)
+    np.testing.assert_allclose(out.q[0], q[0], atol=1e-9)
+    np.testing.assert_allclose(out.T_camera_tooltip[0], T[0] @ builtin_tool.tooltip_numpy(q[0]), atol=1e-9)
+    assert out.extras["loss"][0] < 1e-2 and out.extras["iou"][0] > 0.97 and (out.extras["jaw_sd"][0] > 0)
+    _, c_fw = tracked_information(r, fw, cam, masks.get, cfg)
+    assert info[0][1] < 0.5 * c_fw[0]                          # the midpoint's own information and cost
+    for i in range(1, 5):
+        np.testing.assert_array_equal(out.T_camera_shaft[i], merged.T_camera_shaft[i])
+        np.testing.assert_array_equal(out.T_camera_tooltip[i], merged.T_camera_tooltip[i])
+        assert out.extras["loss"][i] == merged.extras["loss"][i]
+    assert not midpoint_rows(r, builtin_tool, cam, fw, bw, merged, masks.get,
+                             replace(cfg, backward_midpoint=0.0))[1].any()
+    with pytest.raises(ValueError, match="backward_midpoint must be >= 0"):
+        replace(cfg, backward_midpoint=-1.0).check()
+
+
 def test_track_cli_two_pass_writes_both_passes_and_their_merge(tmp_path, video, monkeypatch):
     """--two-pass: kinematics_forward.csv and kinematics_backward.csv hold each pass's rows, kinematics.csv
     each frame's row of one of them (summary.json counts the backward ones); a resumed run that tracks
@@ -1107,14 +1167,18 @@ def test_track_cli_two_pass_writes_both_passes_and_their_merge(tmp_path, video, 
     assert list(fw.frame) == list(range(14)) and list(k.frame) == list(range(14))
     assert list(bw.frame) == list(range(12, -1, -1))
     bwf = {int(f): i for i, f in enumerate(bw.frame)}
-    from_bw = 0
+    from_bw = halfway = 0
     for i in range(14):
         same_f = np.allclose(k.T_camera_tooltip[i], fw.T_camera_tooltip[i])
         same_b = i in bwf and np.allclose(k.T_camera_tooltip[i], bw.T_camera_tooltip[bwf[i]])
-        assert same_f or same_b
+        mid = i in bwf and np.allclose(k.T_camera_shaft[i, :3, 3], (fw.T_camera_shaft[i, :3, 3]
+                                                                    + bw.T_camera_shaft[bwf[i], :3, 3]) / 2)
+        assert same_f or same_b or mid
         from_bw += same_b and not same_f
+        halfway += mid and not (same_f or same_b)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["backward"]["frames"] == 13 and summary["backward"]["rows_taken"] >= from_bw
+    assert summary["backward"]["rows_midpoint"] >= halfway
     assert json.loads((out / "options.json").read_text())["config_changes"] == {"backward_pass": True}
     assert (out / "kinematics_smoothed.csv").is_file()
     # interrupted in the backward pass: the forward rows stand, an earlier run's kinematics.csv is gone

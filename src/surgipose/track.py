@@ -20,7 +20,7 @@ import torch
 from .camera import Camera
 from .coarse import CoarseConfig, coarse_estimate, jaw_scan, joint_recheck
 from .crop import distal_window, make_observation, make_views
-from .geometry import rotation_angle
+from .geometry import rotation_angle, rotvec_from_matrix, rotvec_to_matrix
 from .joints import q_model_to_dvrk, roll_twin
 from .masks import fill_small_holes
 from .objective import hard_iou
@@ -137,6 +137,11 @@ class TrackConfig:
                                        # 0.914 (0.914 -> 0.927); 1200-frame noisy dvrk_model videos 0.700 -> 0.782
                                        # (0.727 -> 0.830) and 0.874 -> 0.912 (0.892 -> 0.936), at 0.5-0.6x the fps
     backward_tie: float = 1.05
+    backward_midpoint: float = 1.05    # ... and where both passes fit a frame (not roll twins), the state halfway between
+                                       # them (rotation on the geodesic, the position and joints averaged) replaces the
+                                       # merged row where it costs at most this x the better pass's (the two sit on the
+                                       # sides of a near tie; midpoint_rows; 0: off).  Noisy bench rows, seeds 1-8:
+                                       # dvrk_model 0.870 -> 0.887 raw, built-in 0.914 -> 0.919 (smoothed 0.926 -> 0.938)
     second_start: bool = True          # a frame right after a suspect one also starts from the good state before it
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
                                        # mask, and a good frame before them, waits for the next frame before the
@@ -216,6 +221,8 @@ class TrackConfig:
         _check_exact(self)
         if self.backward_tie <= 0:
             raise ValueError(f"backward_tie must be > 0 (got {self.backward_tie})")
+        if not self.backward_midpoint >= 0:
+            raise ValueError(f"backward_midpoint must be >= 0 (0: off; got {self.backward_midpoint})")
         if self.backward_pass and self.needs_rgb:
             raise ValueError("backward_pass tracks the masks without the video's colour: it needs the silhouette "
                              "LM (method: lm, no colour terms)")
@@ -646,8 +653,7 @@ def merge_passes(forward: KinematicsTable, backward: KinematicsTable, tie: float
         if fv[i]:
             if not lb[k] < tie * lf[i]:
                 continue
-            R = forward.T_camera_shaft[i, :3, :3].T @ backward.T_camera_shaft[k, :3, :3]
-            if abs(np.arctan2(R[1, 0], R[0, 0])) > np.pi / 2:
+            if _roll_twins(forward.T_camera_shaft[i, :3, :3], backward.T_camera_shaft[k, :3, :3]):
                 continue             # the roll twin
         T[i], q[i], T_tip[i], taken[i] = backward.T_camera_shaft[k], backward.q[k], backward.T_camera_tooltip[k], True
         for c in extras:
@@ -656,24 +662,103 @@ def merge_passes(forward: KinematicsTable, backward: KinematicsTable, tie: float
     return KinematicsTable(forward.frame.copy(), forward.time_s.copy(), T, q, T_tip, extras, forward.source), taken
 
 
+def _roll_twins(Ra: np.ndarray, Rb: np.ndarray) -> bool:
+    """Whether two shaft rotations are each other's 180-degree roll twin (rolls more than 90 deg apart)."""
+    R = Ra.T @ Rb
+    return bool(abs(np.arctan2(R[1, 0], R[0, 0])) > np.pi / 2)
+
+
+def midpoint_rows(renderer, model, camera: Camera, forward: KinematicsTable, backward: KinematicsTable,
+                  merged: KinematicsTable, masks, cfg: TrackConfig | None = None, information: dict | None = None,
+                  known: dict | None = None, mode: str | None = "exact") -> tuple[KinematicsTable, np.ndarray, dict]:
+    """``merged`` (:func:`merge_passes`' table of ``forward`` and ``backward``) with each frame that both passes
+    fitted, not as roll twins, replaced by the state halfway between the two fits (the shaft rotation halfway
+    along the geodesic, its position and the joints averaged) where that state's cost is at most
+    ``cfg.backward_midpoint`` x the better fit's: on a noisy mask the two passes come to rest on either side
+    of a near tie (a yaw or a hidden jaw the mask barely shows), and halfway is nearer the truth more often
+    than either side.  The costs are the Gauss-Newton information's (:func:`surgipose.smooth.view_information`
+    on the frame's crops, the mask's offset eliminated), from ``information`` / ``known`` (frame -> (H, cost)
+    of the forward / backward rows) where given, else computed.  A replaced row keeps its status; its loss
+    and IoU are its last fit's measures (the frame's final LM at 0 iterations, as ``mode``: ``"hybrid"`` the
+    distal crop through ``renderer``, else both crops) and its standard deviations its own.
+    ``renderer``: the tracker's final one (``fine`` where it had one).
+    -> (table, replaced (bool per row), {frame: (H, cost)} of the replaced rows)."""
+    cfg = cfg or TrackConfig()
+    information, known = information or {}, known or {}
+    at = {int(f): k for k, f in enumerate(backward.frame)}
+    T, q = merged.T_camera_shaft.copy(), merged.q.copy()
+    extras = {c: np.array(v, copy=True) for c, v in merged.extras.items()}
+    replaced, info = np.zeros(len(merged), bool), {}
+    k_lm, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
+    score = replace(lm, max_iters=0)
+    sig, tau = cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau
+    for i, f in enumerate(merged.frame):
+        f = int(f)
+        k = at.get(f)
+        if not cfg.backward_midpoint > 0 or k is None or not (forward.valid[i] and backward.valid[k]):
+            continue
+        Tf, qf, Tb, qb = forward.T_camera_shaft[i], forward.q[i], backward.T_camera_shaft[k], backward.q[k]
+        if _roll_twins(Tf[:3, :3], Tb[:3, :3]):
+            continue
+        m = usable_mask(masks(f), cfg)
+        if m is None:
+            continue
+        Ks, obs, _ = make_views(camera, m, None, cfg.crop_size, cfg.full_size)
+        cost_of = lambda T_, q_, have: (have[f][1] if f in have else
+                                        view_information(renderer, T_, q_, Ks, obs, sig, tau, cfg.information_offset)[1])
+        best = min(cost_of(Tf, qf, information), cost_of(Tb, qb, known))
+        Tm = np.eye(4)
+        Tm[:3, :3] = rotvec_to_matrix(0.5 * rotvec_from_matrix(Tb[:3, :3] @ Tf[:3, :3].T)) @ Tf[:3, :3]
+        Tm[:3, 3] = 0.5 * (Tf[:3, 3] + Tb[:3, 3])
+        qm = np.asarray(model.spec.limits.project(0.5 * (qf + qb)[None]), dtype=float)[0]
+        Hm, cm = view_information(renderer, Tm, qm, Ks, obs, sig, tau, cfg.information_offset)
+        if not cm <= cfg.backward_midpoint * best:
+            continue
+        r = refine_lm(renderer, model, Ks[k_lm:], obs[k_lm:], torch.as_tensor(Tm), torch.as_tensor(qm), score)
+        T[i], q[i], replaced[i], info[f] = Tm, qm, True, (Hm, cm)
+        if "loss" in extras:
+            extras["loss"][i] = float(r.loss[0])
+        if "iou" in extras:
+            extras["iou"][i] = float(r.terms["hard_iou"][0])
+        if cfg.report_sd:
+            for c, v in zip(SD_COLS, information_sd(model, Tm, qm, Hm, cm)):
+                if c in extras:
+                    extras[c][i] = v
+    out = KinematicsTable.from_states(model, merged.frame, merged.time_s, T, q, extras)
+    out.T_camera_tooltip[~replaced] = merged.T_camera_tooltip[~replaced]     # the other rows as they were
+    out.source = merged.source
+    return out, replaced, info
+
+
 def second_pass(renderer, model, camera: Camera, forward: KinematicsTable, masks, out_csv,
                 cfg: TrackConfig | None = None, resume: bool = False, progress=None, fine=None,
                 information: dict | None = None) -> tuple[KinematicsTable, dict, dict | None]:
     """``TrackConfig.backward_pass`` after the forward pass: :func:`track_backward` into ``out_csv``, then
-    :func:`merge_passes` with ``cfg.backward_tie`` -> (merged table, the backward pass's summary with
-    ``rows_taken``, the merged table's information: each row's from the pass it came from, where
-    ``information`` (the forward pass's, ``track_frames(information=...)``) is given, else None)."""
+    :func:`merge_passes` with ``cfg.backward_tie`` and :func:`midpoint_rows` with ``cfg.backward_midpoint``
+    -> (merged table, the backward pass's summary with ``rows_taken`` and ``rows_midpoint``, the merged
+    table's information: each row's from the pass it came from or its midpoint's, where ``information``
+    (the forward pass's, ``track_frames(information=...)``) is given, else None)."""
     cfg = cfg or TrackConfig()
     known = {} if information is not None else None
     summary = track_backward(renderer, model, camera, forward, masks, out_csv, cfg, resume=resume,
                              progress=progress, fine=fine, information=known)
-    table, taken = merge_passes(forward, read_csv(out_csv), cfg.backward_tie)
+    backward = read_csv(out_csv)
+    table, taken = merge_passes(forward, backward, cfg.backward_tie)
     summary["rows_taken"] = int(taken.sum())
+    mode = summary["refine_mode"] if summary["refine_mode"] in ("hybrid", "exact") else None
+    final = fine if mode is not None else renderer
+    mid = np.zeros(len(table), bool)
+    if cfg.backward_midpoint > 0 and getattr(final, "has_gauss_newton", False):
+        t0 = time.perf_counter()
+        table, mid, mid_info = midpoint_rows(final, model, camera, forward, backward, table, masks, cfg,
+                                             information, known, mode)
+        summary["seconds_per_stage"]["midpoint"] = time.perf_counter() - t0
+    summary["rows_midpoint"] = int(mid.sum())
     if information is None:
         return table, summary, None
     info = {}
-    for f, t in zip(table.frame, taken):
-        src = known if t else information
+    for f, t, m in zip(table.frame, taken, mid):
+        src = mid_info if m else known if t else information
         if int(f) in src:
             info[int(f)] = src[int(f)]
     return table, summary, info

@@ -344,6 +344,7 @@ def _backward_pass(args, out: Path, first: Path, renderer, model, fine, cam, mas
         summary["seconds_per_stage"][f"backward_{k}"] = v
     summary["backward"] = {"frames": sb["frames"], "status_counts": sb["status_counts"],
                            "rows_taken": sb["rows_taken"], "tie": cfg.backward_tie,
+                           "rows_midpoint": sb["rows_midpoint"], "midpoint_tie": cfg.backward_midpoint,
                            "seconds": round(time.perf_counter() - t0, 3),
                            "files": [str(first), str(path)]}
     return info
