@@ -141,7 +141,7 @@ class TrackConfig:
                                        # them (rotation on the geodesic, the position and joints averaged) replaces the
                                        # merged row where it costs at most this x the better pass's (the two sit on the
                                        # sides of a near tie; midpoint_rows; 0: off).  Noisy bench rows, seeds 1-8:
-                                       # dvrk_model 0.870 -> 0.887 raw, built-in 0.914 -> 0.919 (smoothed 0.926 -> 0.938)
+                                       # dvrk_model 0.870 -> 0.887 raw, built-in 0.914 -> 0.918 (smoothed 0.927 -> 0.936)
     second_start: bool = True          # a frame right after a suspect one also starts from the good state before it
     gap_grace: int = 1                 # a suspect (not far off) fit right after up to this many frames without a
                                        # mask, and a good frame before them, waits for the next frame before the
