@@ -684,18 +684,20 @@ def midpoint_rows(renderer, model, camera: Camera, forward: KinematicsTable, bac
     ``renderer``: the tracker's final one (``fine`` where it had one).
     -> (table, replaced (bool per row), {frame: (H, cost)} of the replaced rows)."""
     cfg = cfg or TrackConfig()
+    replaced, info = np.zeros(len(merged), bool), {}
+    if not cfg.backward_midpoint > 0:
+        return merged, replaced, info
     information, known = information or {}, known or {}
     at = {int(f): k for k, f in enumerate(backward.frame)}
     T, q = merged.T_camera_shaft.copy(), merged.q.copy()
     extras = {c: np.array(v, copy=True) for c, v in merged.extras.items()}
-    replaced, info = np.zeros(len(merged), bool), {}
     k_lm, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
     score = replace(lm, max_iters=0)
     sig, tau = cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau
     for i, f in enumerate(merged.frame):
         f = int(f)
         k = at.get(f)
-        if not cfg.backward_midpoint > 0 or k is None or not (forward.valid[i] and backward.valid[k]):
+        if k is None or not (forward.valid[i] and backward.valid[k]):
             continue
         Tf, qf, Tb, qb = forward.T_camera_shaft[i], forward.q[i], backward.T_camera_shaft[k], backward.q[k]
         if _roll_twins(Tf[:3, :3], Tb[:3, :3]):
@@ -747,8 +749,8 @@ def second_pass(renderer, model, camera: Camera, forward: KinematicsTable, masks
     summary["rows_taken"] = int(taken.sum())
     mode = summary["refine_mode"] if summary["refine_mode"] in ("hybrid", "exact") else None
     final = fine if mode is not None else renderer
-    mid = np.zeros(len(table), bool)
-    if cfg.backward_midpoint > 0 and getattr(final, "has_gauss_newton", False):
+    mid, mid_info = np.zeros(len(table), bool), {}
+    if getattr(final, "has_gauss_newton", False):        # the costs are Gauss-Newton passes
         t0 = time.perf_counter()
         table, mid, mid_info = midpoint_rows(final, model, camera, forward, backward, table, masks, cfg,
                                              information, known, mode)
