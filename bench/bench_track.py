@@ -86,6 +86,8 @@ def main():
     ap.add_argument("--seed", type=int, default=1, help="seed of the synthetic videos (their motion noise, masks, "
                     "scene): other seeds are other videos of the same trajectories")
     a = ap.parse_args()
+    if a.two_pass and a.method != "lm":        # the backward pass fits silhouettes with the LM (TrackConfig.check)
+        ap.error(f"--two-pass needs --method lm (the backward pass fits the masks alone), not --method {a.method}")
     torch.set_num_threads(1)
     model = load_tool(a.tool)
     renderer = PrimitiveRenderer(model, get_primitives(model))

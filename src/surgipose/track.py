@@ -694,18 +694,23 @@ def midpoint_rows(renderer, model, camera: Camera, forward: KinematicsTable, bac
     k_lm, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
     score = replace(lm, max_iters=0)
     sig, tau = cfg.exact_lm.render.sigma_px, cfg.exact_lm.render.depth_tau
+    todo = []           # (row, frame, backward row) of the frames both passes fitted, not as roll twins
     for i, f in enumerate(merged.frame):
-        f = int(f)
-        k = at.get(f)
-        if k is None or not (forward.valid[i] and backward.valid[k]):
+        k = at.get(int(f))
+        if (k is not None and forward.valid[i] and backward.valid[k]
+                and not _roll_twins(forward.T_camera_shaft[i][:3, :3], backward.T_camera_shaft[k][:3, :3])):
+            todo.append((i, int(f), k))
+
+    def prepare(item):
+        m = usable_mask(masks(item[1]), cfg)
+        return None if m is None else make_views(camera, m, None, cfg.crop_size, cfg.full_size)
+
+    # their masks read and cropped ahead, beside the Gauss-Newton passes (as the passes read them)
+    for (i, f, k), views, _ in read_ahead(todo, prepare, cfg.read_ahead):
+        if views is None:
             continue
         Tf, qf, Tb, qb = forward.T_camera_shaft[i], forward.q[i], backward.T_camera_shaft[k], backward.q[k]
-        if _roll_twins(Tf[:3, :3], Tb[:3, :3]):
-            continue
-        m = usable_mask(masks(f), cfg)
-        if m is None:
-            continue
-        Ks, obs, _ = make_views(camera, m, None, cfg.crop_size, cfg.full_size)
+        Ks, obs, _ = views
         cost_of = lambda T_, q_, have: (have[f][1] if f in have else
                                         view_information(renderer, T_, q_, Ks, obs, sig, tau, cfg.information_offset)[1])
         best = min(cost_of(Tf, qf, information), cost_of(Tb, qb, known))
