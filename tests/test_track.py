@@ -1141,6 +1141,19 @@ def test_midpoint_rows_take_the_state_halfway_where_it_fits_as_well_but_not_acro
         np.testing.assert_array_equal(out.T_camera_shaft[i], merged.T_camera_shaft[i])
         np.testing.assert_array_equal(out.T_camera_tooltip[i], merged.T_camera_tooltip[i])
         assert out.extras["loss"][i] == merged.extras["loss"][i]
+    # the masks read ahead in a background thread (read_ahead) or one after another: the same rows; a mask
+    # that cannot be read is raised here, not lost in the thread
+    same, mid0, _ = midpoint_rows(r, builtin_tool, cam, fw, bw, merged, masks.get, replace(cfg, read_ahead=0))
+    assert mid0.tolist() == mid.tolist()
+    np.testing.assert_array_equal(same.T_camera_shaft, out.T_camera_shaft)
+
+    def unreadable(i):
+        if i == 1:
+            raise OSError("masks/000001.png: cannot be read")
+        return masks.get(i)
+
+    with pytest.raises(OSError, match="000001.png"):
+        midpoint_rows(r, builtin_tool, cam, fw, bw, merged, unreadable, cfg)
     assert not midpoint_rows(r, builtin_tool, cam, fw, bw, merged, masks.get,
                              replace(cfg, backward_midpoint=0.0))[1].any()
     with pytest.raises(ValueError, match="backward_midpoint must be >= 0"):
