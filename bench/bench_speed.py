@@ -1,16 +1,19 @@
 """End-to-end speed of `surgipose track` (decode, masks, crop, optimise, write) on a 640x480 video, per
 tool and mask kind, alternating runs.  Run:
     MUJOCO_GL=egl .venv/bin/python bench/bench_speed.py [--tool builtin] [--tool URDF] [--frames 300]
-        [--rounds 3] [--masks masks_noisy,masks] [--trajectory tissue_lift] [--seed 3] [--two-pass]
+        [--rounds 3] [--masks masks_noisy,masks] [--trajectory tissue_lift] [--seed 3] [--two-pass] [--smooth N]
 
 Renders each tool's video once (the project's synthetic trajectory, 640x480, fx 900 px), then runs
-`surgipose track VIDEO --camera --masks --tool --out --no-overlay --smooth 0 [--two-pass]` in a fresh
+`surgipose track VIDEO --camera --masks --tool --out --no-overlay [--two-pass] [--smooth N]` in a fresh
 process for every (tool, masks) in turn, `--rounds` times: the machine's speed drifts, so compare within
 a round.  A run that compiled numba kernels (`summary.json` `kernels_compiled` > 0: the first after an
 install or a change of the kernels) is run again, as its timings include the compilation.  Prints per
 run `fps` (frames over the tracking seconds: decode, masks, crop, fits, coarse searches, write),
 `fps_excluding_coarse`, the median ms per frame and ms per frame of the main stages (decode, mask and
-crop are the read-ahead thread's, beside the fits); then per configuration the median and best fps."""
+crop are the read-ahead thread's, beside the fits); then per configuration the median and best fps.
+The smoothing is the tracker's default unless --smooth is given: its information, made beside the fits, is
+not in `fps`, and with --two-pass it gives the midpoints their passes' costs (with --smooth 0 they are
+computed again)."""
 import argparse
 import json
 import os
@@ -29,11 +32,11 @@ from surgipose.tool import load_tool
 STAGES = ("decode", "mask", "crop", "optimise", "joint_check", "coarse", "write")
 
 
-def track_once(video_dir: Path, masks: str, tool: str, out: Path, two_pass: bool) -> dict:
+def track_once(video_dir: Path, masks: str, tool: str, out: Path, two_pass: bool, smooth: int | None) -> dict:
     """One `surgipose track` run in a fresh process -> its summary.json (SystemExit on a failed run)."""
     cmd = [sys.executable, "-m", "surgipose.cli", "track", str(video_dir / "video.mp4"), "--camera",
            str(video_dir / "camera.yaml"), "--masks", str(video_dir / masks), "--tool", tool, "--out", str(out),
-           "--no-overlay", "--smooth", "0"] + (["--two-pass"] if two_pass else [])
+           "--no-overlay"] + (["--two-pass"] if two_pass else []) + ([] if smooth is None else ["--smooth", str(smooth)])
     p = subprocess.run(cmd, capture_output=True, text=True)
     if p.returncode != 0:
         sys.exit(f"bench_speed: track failed (rc {p.returncode}): {p.stderr.strip().splitlines()[-1:]}")
@@ -49,6 +52,7 @@ def main():
     ap.add_argument("--trajectory", default="tissue_lift", choices=["tissue_lift", "needle_pickup", "random"])
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--two-pass", action="store_true", help="track with --two-pass (the backward pass and the merge)")
+    ap.add_argument("--smooth", type=int, default=None, help="surgipose track --smooth (default: its own)")
     a = ap.parse_args()
     tools = a.tool or ["builtin"]
     masks = [m for m in a.masks.split(",") if m]
@@ -72,9 +76,9 @@ def main():
             order = [(t, m) for t in tools for m in masks]
             for tool, mk in (order if r % 2 == 0 else order[::-1]):
                 d, name = videos[tool]
-                s = track_once(d, mk, tool, tmp / "out", a.two_pass)
+                s = track_once(d, mk, tool, tmp / "out", a.two_pass, a.smooth)
                 if s.get("kernels_compiled", 0) > 0:          # its timings include the compilation
-                    s = track_once(d, mk, tool, tmp / "out", a.two_pass)
+                    s = track_once(d, mk, tool, tmp / "out", a.two_pass, a.smooth)
                 st, n = s["seconds_per_stage"], s["frames"]
                 runs.setdefault((name, mk), []).append(s["fps"])
                 print(f"{r:>5} {name:>21} {mk:>11} {s['fps']:>6.1f} {s['fps_excluding_coarse']:>9.1f} "
