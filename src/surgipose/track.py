@@ -681,7 +681,8 @@ def midpoint_rows(renderer, model, camera: Camera, forward: KinematicsTable, bac
     of the forward / backward rows) where given, else computed.  A replaced row keeps its status; its loss
     and IoU are its last fit's measures (the frame's final LM at 0 iterations, as ``mode``: ``"hybrid"`` the
     distal crop through ``renderer``, else both crops) and its standard deviations its own.
-    ``renderer``: the tracker's final one (``fine`` where it had one).
+    ``renderer``: the tracker's final one (``fine`` where it had one).  The frames' masks are read and
+    cropped ahead by a background thread (``cfg.read_ahead``, :func:`read_ahead`; 0: one after another).
     -> (table, replaced (bool per row), {frame: (H, cost)} of the replaced rows)."""
     cfg = cfg or TrackConfig()
     replaced, info = np.zeros(len(merged), bool), {}
