@@ -274,13 +274,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
         own = lambda k, r0=int(reverse_from): r0 - k
         frames = ((own(i), rgb, t) for i, rgb, t in frames)
         masks = (lambda m: lambda k: m(own(k)))(masks)
-    mode = None
-    if fine is not None and cfg.method == "lm":
-        mode = cfg.fine_mode
-        if mode == "auto":
-            from .render.mesh import cached_agreement
-
-            mode = "hybrid" if cached_agreement(renderer, fine, model) >= cfg.agreement_min else "exact"
+    mode = refine_mode(renderer, fine, model, cfg)
     out_csv = Path(out_csv)
     done, prev = set(), initial   # initial: optional (T_camera_shaft, q) to warm-start the first frame
     if resume and out_csv.is_file():
@@ -604,6 +598,19 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
 _END = object()
 
 
+def refine_mode(renderer, fine, model, cfg: TrackConfig) -> str | None:
+    """How :func:`track_frames` uses the fine renderer ``fine``: "hybrid" or "exact" (``cfg.fine_mode``; "auto":
+    "hybrid" where the search renderer's silhouettes agree with it, :func:`surgipose.render.mesh.cached_agreement`
+    >= ``cfg.agreement_min``), or None (no fine renderer, or not the LM method)."""
+    if fine is None or cfg.method != "lm":
+        return None
+    if cfg.fine_mode != "auto":
+        return cfg.fine_mode
+    from .render.mesh import cached_agreement
+
+    return "hybrid" if cached_agreement(renderer, fine, model) >= cfg.agreement_min else "exact"
+
+
 def track_backward(renderer, model, camera: Camera, forward: KinematicsTable, masks, out_csv,
                    cfg: TrackConfig | None = None, resume: bool = False, progress=None, fine=None,
                    information: dict | None = None) -> dict:
@@ -753,7 +760,7 @@ def second_pass(renderer, model, camera: Camera, forward: KinematicsTable, masks
     backward = read_csv(out_csv)
     table, taken = merge_passes(forward, backward, cfg.backward_tie)
     summary["rows_taken"] = int(taken.sum())
-    mode = summary["refine_mode"] if summary["refine_mode"] in ("hybrid", "exact") else None
+    mode = refine_mode(renderer, fine, model, cfg)
     final = fine if mode is not None else renderer
     mid, mid_info = np.zeros(len(table), bool), {}
     if getattr(final, "has_gauss_newton", False):        # the costs are Gauss-Newton passes
