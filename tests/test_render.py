@@ -319,6 +319,22 @@ def test_lm_joint_prior_holds_joints(tool):
     assert bare.terms == {} and "hard_iou" in free.terms
     assert torch.equal(bare.T_camera_shaft, free.T_camera_shaft) and torch.equal(bare.q, free.q)
     assert torch.equal(bare.loss, free.loss) and np.array_equal(bare.history, free.history)
+    # the hard IoU alone (the tracker's fits): the same fit and IoU, which is the render's against the mask
+    iou = refine_lm(tool_renderer(tool), tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), LMConfig(max_iters=8),
+                    terms="iou")
+    assert set(iou.terms) == {"hard_iou"} and {"hard_iou", "silhouette", "mask_mse"} <= set(free.terms)
+    assert torch.equal(iou.terms["hard_iou"], free.terms["hard_iou"]) and torch.equal(iou.q, free.q)
+    assert float(iou.terms["hard_iou"][0]) > 0.9
+    # ... computed in numpy as objective.hard_iou_of does in torch (soft edges, a validity mask, none)
+    from surgipose.objective import Observation, hard_iou_of
+    from surgipose.refine import _hard_iou_np
+
+    rng = np.random.default_rng(3)
+    a, m = rng.uniform(0, 1, (2, 40, 50))
+    v = (rng.uniform(0, 1, (40, 50)) > 0.2).astype(float)
+    for valid in (v, None):
+        o = Observation(torch.from_numpy(m), None, None if valid is None else torch.from_numpy(valid))
+        assert _hard_iou_np(a, m, np.ones_like(m) if valid is None else valid) == hard_iou_of(torch.from_numpy(a), o)
 
 
 def test_lm_max_tries_bounds_the_rejected_steps(tool):

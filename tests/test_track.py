@@ -556,8 +556,8 @@ def test_a_noisy_videos_search_refines_noisy_jaw_lines_of_the_scan(tmp_path, bui
 
     lm = trk.refine_lm
 
-    def spy(renderer, model, Ks, obs, T0, q0, lcfg):
-        res = lm(renderer, model, Ks, obs, T0, q0, lcfg)
+    def spy(renderer, model, Ks, obs, T0, q0, lcfg, **kw):
+        res = lm(renderer, model, Ks, obs, T0, q0, lcfg, **kw)
         hit = [k for k, ql in enumerate(scanned.get("q", [])) if now[-1] == 20 and np.allclose(q0.numpy(), ql)]
         refined.extend(hit)
         if hit == [1]:
@@ -608,8 +608,8 @@ def test_a_deferred_answer_is_fitted_from_its_state_and_moved_with_the_track(tmp
 
     lm = trk.refine_lm
 
-    def spy(renderer, model, Ks, obs, T0, q0, lcfg):
-        res = lm(renderer, model, Ks, obs, T0, q0, lcfg)
+    def spy(renderer, model, Ks, obs, T0, q0, lcfg, **kw):
+        res = lm(renderer, model, Ks, obs, T0, q0, lcfg, **kw)
         if now[-1] == 21 and 21 in alts and np.allclose(q0.numpy(), alts[21][1]):
             moved = not np.allclose(T0.numpy()[:3, 3], alts[21][0][:3, 3])
             starts.append(moved)
@@ -682,9 +682,9 @@ def test_the_frame_after_a_suspect_one_also_starts_from_the_good_state_before_it
         alts[now[-1]] = k.get("alt")
         return one(*a, **k)
 
-    def lm(renderer, model, Ks, obs, T, q, cfg):
+    def lm(renderer, model, Ks, obs, T, q, cfg, **kw):
         fits.append((now[-1], np.asarray(T).copy()))
-        return refine_lm(renderer, model, Ks, obs, T, q, cfg)
+        return refine_lm(renderer, model, Ks, obs, T, q, cfg, **kw)
 
     monkeypatch.setattr(trk, "_one", spy)
     monkeypatch.setattr(trk, "refine_lm", lm)
@@ -851,9 +851,9 @@ def test_rotation_prior_follows_the_video_cost_and_waits_after_a_reinitialisatio
 
     refine_lm = trk.refine_lm
 
-    def lm(renderer, model, Ks, obs, T, q, cfg):
+    def lm(renderer, model, Ks, obs, T, q, cfg, **kw):
         w.setdefault(now[-1], set()).add((cfg.w_prior_rot, cfg.w_prior_q))
-        return refine_lm(renderer, model, Ks, obs, T, q, cfg)
+        return refine_lm(renderer, model, Ks, obs, T, q, cfg, **kw)
 
     monkeypatch.setattr(trk, "refine_lm", lm)
     r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))

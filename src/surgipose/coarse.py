@@ -421,7 +421,7 @@ def _polish(renderer, model, Ks, views, cands, lm: LMConfig):
     for T, q in cands:
         try:
             r = refine_lm(renderer, model, Ks, views, torch.as_tensor(T, dtype=torch.float64),
-                          torch.as_tensor(q, dtype=torch.float64), lm)
+                          torch.as_tensor(q, dtype=torch.float64), lm, terms="iou")
         except ValueError:
             continue
         if not r.ok[0]:

@@ -316,6 +316,14 @@ def valid_pixels(o: Observation) -> tuple[np.ndarray, float]:
     return v, max(float(v.sum()), 1.0)
 
 
+def _hard_iou_np(alpha: np.ndarray, mask: np.ndarray, valid: np.ndarray) -> float:
+    """:func:`~surgipose.objective.hard_iou_of` in numpy (the analytic path's prepared mask and validity)."""
+    v = valid > 0.5
+    a, m = (alpha > 0.5) & v, (mask > 0.5) & v
+    u = int(np.count_nonzero(a | m))
+    return int(np.count_nonzero(a & m)) / u if u > 0 else 0.0
+
+
 def _terms_np(alphas, prep) -> dict:
     """:func:`loss_terms`' silhouette terms (silhouette, mask_mse; averaged over the crops) in numpy,
     from renders ``alphas`` and the analytic path's prepared views (mask, validity: float64)."""
@@ -330,13 +338,13 @@ def _terms_np(alphas, prep) -> dict:
 
 
 def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tensor, q0: torch.Tensor,
-              cfg: LMConfig | None = None, terms: bool = True) -> RefineResult:
+              cfg: LMConfig | None = None, terms: bool | str = True) -> RefineResult:
     """Refine ONE hypothesis (T0 (4,4) or (1,4,4), q0 (3,)) with Levenberg-Marquardt.  With
     ``cfg.w_prior_q > 0`` the joints are pulled toward their starting value q0 (projected), with
     ``cfg.w_prior_rot > 0`` the rotation toward T0's; the reported loss is the image cost alone.
     ``terms`` False: the result's ``terms`` (silhouette terms, hard IoU) are left empty, for callers
-    that use only the state, the loss and the history."""
-    want_terms = terms
+    that use only the state, the loss and the history; "iou": the hard IoU alone."""
+    want_terms, iou_only = bool(terms), terms == "iou"
     cfg = cfg or LMConfig()
     dtype = torch.float64
     T0 = torch.as_tensor(T0, dtype=dtype).reshape(4, 4)
@@ -349,7 +357,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
         raise RefineError("the hypothesis puts the tool behind the camera (z <= 0)")
 
     lim = fit_limits(model, cfg)
-    q0 = lim.project(q0)
+    q0 = torch.from_numpy(lim.project(q0.detach().cpu().numpy())).to(q0.device)   # (numpy: the same values, faster)
     nv = len(views)
     analytic = (getattr(renderer, "has_gauss_newton", False) and cfg.jacobian == "analytic"
                 and not (cfg.w_parts > 0 and any(o.parts is not None for _, o in views))
@@ -463,16 +471,19 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 break
         # silhouette terms and the hard IoU of the last crop at the final state, from its render
         terms = {}
-        if want_terms and analytic:
+        if want_terms and not iou_only and analytic:
             terms = _terms_np([al.numpy() for al in alphas], prep)
-        elif want_terms:
+        elif want_terms and not iou_only:
             for al, (_, o) in zip(alphas, views):
                 for k, v in loss_terms(RenderOutput(al[None], None, None, None), o, LossWeights(rgb=0.0)).items():
                     terms[k] = terms.get(k, 0.0) + v / nv
         if want_terms:
-            terms["hard_iou"] = torch.tensor([hard_iou_of(alphas[-1], views[-1][1])])
+            iou = (_hard_iou_np(alphas[-1].numpy(), prep[-1][1], prep[-1][3]) if analytic
+                   else hard_iou_of(alphas[-1], views[-1][1]))
+            terms["hard_iou"] = torch.tensor([iou])
+    finite = math.isfinite(cost) and bool(np.isfinite(np.asarray(Tc)).all())
     Tc, qc = torch.as_tensor(Tc), torch.as_tensor(qc)
-    ok = np.array([math.isfinite(cost) and bool(torch.isfinite(Tc).all()) and float(Tc[2, 3]) > 0])
+    ok = np.array([finite and float(Tc[2, 3]) > 0])
     # loss: the image residual cost alone (no prior, no contour term), comparable across calls
     return RefineResult(Tc[None], qc[None], torch.tensor([img_cost]), terms, np.array(hist)[:, None], np.array([it]),
                         [reason], ok)

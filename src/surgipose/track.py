@@ -729,7 +729,8 @@ def midpoint_rows(renderer, model, camera: Camera, forward: KinematicsTable, bac
         Hm, cm = view_information(renderer, Tm, qm, Ks, obs, sig, tau, cfg.information_offset)
         if not cm <= cfg.backward_midpoint * best:
             continue
-        r = refine_lm(renderer, model, Ks[k_lm:], obs[k_lm:], torch.as_tensor(Tm), torch.as_tensor(qm), score)
+        r = refine_lm(renderer, model, Ks[k_lm:], obs[k_lm:], torch.as_tensor(Tm), torch.as_tensor(qm), score,
+                      terms="iou")
         T[i], q[i], replaced[i], info[f] = Tm, qm, True, (Hm, cm)
         if "loss" in extras:
             extras["loss"][i] = float(r.loss[0])
@@ -932,7 +933,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
                             e = e2
                     return e, so
                 if cfg.method == "lm":
-                    res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(start[1]), cfg.lm)
+                    res = refine_lm(renderer, model, Ks, obs, torch.tensor(T_pred), torch.tensor(start[1]), cfg.lm,
+                                    terms="iou")
                 else:
                     res = refine(renderer, model, Ks, obs, torch.tensor(T_pred, dtype=torch.float32)[None],
                                  torch.tensor(start[1], dtype=torch.float32)[None], cfg.refine)
@@ -1194,7 +1196,7 @@ def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
     """The last LM of a frame, through the fine renderer ("hybrid": ``cfg.fine_lm`` on the distal
     crop; "exact": ``cfg.exact_lm`` on both) -> (T, q, cost, iou, its) or None."""
     k, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
-    r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.as_tensor(T), torch.as_tensor(q), lm)
+    r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.as_tensor(T), torch.as_tensor(q), lm, terms="iou")
     if not r.ok[0]:
         return None
     return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
@@ -1400,7 +1402,7 @@ def _start_twin(renderer, model, camera, mask, T, q, cfg: TrackConfig, fine, mod
     T2, q2 = roll_twin(T, q)
     views = make_views(camera, mask, None, cfg.crop_size, cfg.full_size) if views is None else views
     sK, sobs = _search_views(views, cfg) if mode == "exact" and fine is not None else views[:2]   # the twin's search state
-    r = refine_lm(renderer, model, sK, sobs, torch.tensor(T2), torch.tensor(q2), cfg.lm)
+    r = refine_lm(renderer, model, sK, sobs, torch.tensor(T2), torch.tensor(q2), cfg.lm, terms="iou")
     if not r.ok[0]:
         return None
     S = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy())
