@@ -325,6 +325,9 @@ def test_lm_joint_prior_holds_joints(tool):
     assert set(iou.terms) == {"hard_iou"} and {"hard_iou", "silhouette", "mask_mse"} <= set(free.terms)
     assert torch.equal(iou.terms["hard_iou"], free.terms["hard_iou"]) and torch.equal(iou.q, free.q)
     assert float(iou.terms["hard_iou"][0]) > 0.9
+    with pytest.raises(ValueError, match="terms"):
+        refine_lm(tool_renderer(tool), tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), LMConfig(max_iters=1),
+                  terms="IoU")
     # ... computed in numpy as objective.hard_iou_of does in torch (soft edges, a validity mask, none)
     from surgipose.objective import Observation, hard_iou_of
     from surgipose.refine import _hard_iou_np

@@ -344,6 +344,8 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
     ``cfg.w_prior_rot > 0`` the rotation toward T0's; the reported loss is the image cost alone.
     ``terms`` False: the result's ``terms`` (silhouette terms, hard IoU) are left empty, for callers
     that use only the state, the loss and the history; "iou": the hard IoU alone."""
+    if terms not in (True, False, "iou"):
+        raise ValueError(f"refine_lm terms must be True, False or 'iou', not {terms!r}")
     want_terms, iou_only = bool(terms), terms == "iou"
     cfg = cfg or LMConfig()
     dtype = torch.float64
@@ -481,9 +483,8 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
             iou = (_hard_iou_np(alphas[-1].numpy(), prep[-1][1], prep[-1][3]) if analytic
                    else hard_iou_of(alphas[-1], views[-1][1]))
             terms["hard_iou"] = torch.tensor([iou])
-    finite = math.isfinite(cost) and bool(np.isfinite(np.asarray(Tc)).all())
     Tc, qc = torch.as_tensor(Tc), torch.as_tensor(qc)
-    ok = np.array([finite and float(Tc[2, 3]) > 0])
+    ok = np.array([math.isfinite(cost) and bool(torch.isfinite(Tc).all()) and float(Tc[2, 3]) > 0])
     # loss: the image residual cost alone (no prior, no contour term), comparable across calls
     return RefineResult(Tc[None], qc[None], torch.tensor([img_cost]), terms, np.array(hist)[:, None], np.array([it]),
                         [reason], ok)
