@@ -328,16 +328,19 @@ def test_lm_joint_prior_holds_joints(tool):
     with pytest.raises(ValueError, match="terms"):
         refine_lm(tool_renderer(tool), tool, Ks, obs, torch.tensor(Tgt), torch.tensor(q0), LMConfig(max_iters=1),
                   terms="IoU")
-    # ... computed in numpy as objective.hard_iou_of does in torch (soft edges, a validity mask, none)
-    from surgipose.objective import Observation, hard_iou_of
-    from surgipose.refine import _hard_iou_np
+    # ... computed in numpy (objective.hard_iou_arrays, which hard_iou_of calls): soft edges, a validity mask
+    # (float or bool), none
+    from surgipose.objective import Observation, hard_iou_arrays, hard_iou_of
 
     rng = np.random.default_rng(3)
     a, m = rng.uniform(0, 1, (2, 40, 50))
     v = (rng.uniform(0, 1, (40, 50)) > 0.2).astype(float)
-    for valid in (v, None):
+    for valid in (v, v > 0.5, None):
+        sel = np.ones_like(m, bool) if valid is None else np.asarray(valid) > 0.5
+        ref = ((a > 0.5) & (m > 0.5) & sel).sum() / (((a > 0.5) | (m > 0.5)) & sel).sum()
         o = Observation(torch.from_numpy(m), None, None if valid is None else torch.from_numpy(valid))
-        assert _hard_iou_np(a, m, np.ones_like(m) if valid is None else valid) == hard_iou_of(torch.from_numpy(a), o)
+        assert hard_iou_arrays(a, m, np.ones_like(m) if valid is None else valid) == hard_iou_of(torch.from_numpy(a), o)
+        assert hard_iou_of(torch.from_numpy(a), o) == pytest.approx(ref, abs=1e-15)
 
 
 def test_lm_max_tries_bounds_the_rejected_steps(tool):

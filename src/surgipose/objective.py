@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as Fnn
 
@@ -105,10 +106,16 @@ def hard_iou(renderer, T, q, K, obs: Observation) -> float:
 
 def hard_iou_of(alpha: torch.Tensor, obs: Observation) -> float:
     """IoU of a rendered silhouette (H, W) thresholded at 0.5 with the observed mask over valid pixels."""
-    a = alpha > 0.5
-    m = obs.mask > 0.5
-    if obs.valid is not None:
-        v = obs.valid if obs.valid.dtype == torch.bool else obs.valid > 0.5
+    arr = lambda x: x.detach().cpu().numpy()
+    return hard_iou_arrays(arr(alpha), arr(obs.mask), None if obs.valid is None else arr(obs.valid))
+
+
+def hard_iou_arrays(alpha: np.ndarray, mask: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """:func:`hard_iou_of` on numpy arrays: alpha and mask thresholded at 0.5, over the pixels where
+    ``valid`` (bool, or > 0.5; None: all)."""
+    a, m = alpha > 0.5, mask > 0.5
+    if valid is not None:
+        v = valid > 0.5
         a, m = a & v, m & v
-    u = (a | m).sum()
-    return float((a & m).sum()) / float(u) if u > 0 else 0.0
+    u = int(np.count_nonzero(a | m))
+    return int(np.count_nonzero(a & m)) / u if u > 0 else 0.0

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .geometry import axis_angle_to_matrix, rotvec_to_matrix
-from .objective import LossWeights, Observation, hard_iou_of, loss_terms, total_loss
+from .objective import LossWeights, Observation, hard_iou_arrays, hard_iou_of, loss_terms, total_loss
 from .render.base import RenderOutput, RenderSettings
 
 
@@ -316,14 +316,6 @@ def valid_pixels(o: Observation) -> tuple[np.ndarray, float]:
     return v, max(float(v.sum()), 1.0)
 
 
-def _hard_iou_np(alpha: np.ndarray, mask: np.ndarray, valid: np.ndarray) -> float:
-    """:func:`~surgipose.objective.hard_iou_of` in numpy (the analytic path's prepared mask and validity)."""
-    v = valid > 0.5
-    a, m = (alpha > 0.5) & v, (mask > 0.5) & v
-    u = int(np.count_nonzero(a | m))
-    return int(np.count_nonzero(a & m)) / u if u > 0 else 0.0
-
-
 def _terms_np(alphas, prep) -> dict:
     """:func:`loss_terms`' silhouette terms (silhouette, mask_mse; averaged over the crops) in numpy,
     from renders ``alphas`` and the analytic path's prepared views (mask, validity: float64)."""
@@ -359,7 +351,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
         raise RefineError("the hypothesis puts the tool behind the camera (z <= 0)")
 
     lim = fit_limits(model, cfg)
-    q0 = torch.from_numpy(lim.project(q0.detach().cpu().numpy())).to(q0.device)   # (numpy: the same values, faster)
+    q0 = lim.project(q0)
     nv = len(views)
     analytic = (getattr(renderer, "has_gauss_newton", False) and cfg.jacobian == "analytic"
                 and not (cfg.w_parts > 0 and any(o.parts is not None for _, o in views))
@@ -473,14 +465,15 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 break
         # silhouette terms and the hard IoU of the last crop at the final state, from its render
         terms = {}
-        if want_terms and not iou_only and analytic:
-            terms = _terms_np([al.numpy() for al in alphas], prep)
-        elif want_terms and not iou_only:
-            for al, (_, o) in zip(alphas, views):
-                for k, v in loss_terms(RenderOutput(al[None], None, None, None), o, LossWeights(rgb=0.0)).items():
-                    terms[k] = terms.get(k, 0.0) + v / nv
-        if want_terms:
-            iou = (_hard_iou_np(alphas[-1].numpy(), prep[-1][1], prep[-1][3]) if analytic
+        if want_terms and not iou_only:
+            if analytic:
+                terms = _terms_np([al.numpy() for al in alphas], prep)
+            else:
+                for al, (_, o) in zip(alphas, views):
+                    for k, v in loss_terms(RenderOutput(al[None], None, None, None), o, LossWeights(rgb=0.0)).items():
+                        terms[k] = terms.get(k, 0.0) + v / nv
+        if want_terms:          # (the analytic path's prepared float64 mask and validity)
+            iou = (hard_iou_arrays(alphas[-1].numpy(), prep[-1][1], prep[-1][3]) if analytic
                    else hard_iou_of(alphas[-1], views[-1][1]))
             terms["hard_iou"] = torch.tensor([iou])
     Tc, qc = torch.as_tensor(Tc), torch.as_tensor(qc)
