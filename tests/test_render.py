@@ -343,6 +343,38 @@ def test_lm_joint_prior_holds_joints(tool):
         assert hard_iou_of(torch.from_numpy(a), o) == pytest.approx(ref, abs=1e-15)
 
 
+@pytest.mark.parametrize("renderer", ["cones", "mesh"])
+def test_lm_normal_is_the_information_at_its_result(tool, renderer):
+    """refine_lm(normal=True): the image's normal equations and cost at the final state, exactly what
+    smooth.view_information computes there (the tracker writes the rows' sd columns and the smoother's
+    information from it), also with priors (left out of it) and a mask offset; without ``normal`` a fit
+    that ends at its iteration limit has none (its last state's equations were never computed)."""
+    from surgipose.crop import make_views
+    from surgipose.refine import LMConfig, refine_lm
+    from surgipose.render.mesh import MeshRenderer
+    from surgipose.smooth import view_information
+
+    cam, Tgt, qgt = _scene(tool)
+    mask = mesh_mask(tool, Tgt, qgt, cam.K, cam.height, cam.width, max_faces=None)
+    Ks, obs, _ = make_views(cam, mask, None, 128, 64)
+    r = tool_renderer(tool) if renderer == "cones" else MeshRenderer(tool)
+    T0 = Tgt.copy()
+    T0[:3, 3] += [4e-4, -3e-4, 1e-3]
+    q0 = qgt + np.array([0.05, 0.1, -0.08])
+    for lm in (LMConfig(max_iters=3, tol=0.0), LMConfig(max_iters=3, tol=0.0, w_prior_q=0.5, w_prior_rot=0.2),
+               LMConfig(max_iters=3, tol=0.0, offset_prior=0.1)):
+        res = refine_lm(r, tool, Ks, obs, torch.tensor(T0), torch.tensor(q0), lm, terms=False, normal=True)
+        assert res.normal is not None and res.reason[0] == "max_iters"
+        H, c = view_information(r, res.T_camera_shaft[0].numpy(), res.q[0].numpy(), Ks, obs, lm.render.sigma_px,
+                                lm.render.depth_tau, lm.offset_prior)
+        assert np.array_equal(res.normal[0], H) and res.normal[1] == c
+        assert np.abs(H).max() > 0 and c > 0
+        # the same fit without it
+        plain = refine_lm(r, tool, Ks, obs, torch.tensor(T0), torch.tensor(q0), lm, terms=False)
+        assert torch.equal(plain.T_camera_shaft, res.T_camera_shaft) and torch.equal(plain.q, res.q)
+        assert plain.normal is None
+
+
 def test_lm_max_tries_bounds_the_rejected_steps(tool):
     """LMConfig.max_tries: an iteration tries at most that many damped steps; where none lowers the
     cost the fit ends "converged" at its start.  A renderer whose every state but the start costs more

@@ -1523,7 +1523,8 @@ def test_track_cli_resumed_run_smooths_with_every_rows_information(tmp_path, bui
 @pytest.mark.parametrize("mode", ["hybrid", "exact"])
 def test_track_with_the_exact_mesh_both_modes(tmp_path, builtin_tool, video, mode):
     """The exact-mesh renderer ends every frame; both ways of using it track the clip to a fraction
-    of a millimetre, and "auto" picks hybrid for the built-in tool (its cones are exact)."""
+    of a millimetre, and "auto" picks hybrid for the built-in tool (its cones are exact); the information
+    the tracker hands on equals the table's."""
     from surgipose.evaluate import evaluate
     from surgipose.masks import MaskSource
     from surgipose.render.fit import get_primitives
@@ -1546,6 +1547,8 @@ def test_track_with_the_exact_mesh_both_modes(tmp_path, builtin_tool, video, mod
                         information=info)
     assert summ["refine_mode"] == mode and summ["status_counts"]["tracked"] >= n - 1
     _assert_information_matches(info, fine, cam, read_csv(tmp_path / "k.csv"), lambda i: ms[i])
+    # "exact": the rows' information is their last fit's (refine_lm's normal), the very same; "hybrid" computes it
+    assert summ["information_computed"] == (0 if mode == "exact" else len(info))
     sub = KinematicsTable(gt.frame[:n], gt.time_s[:n], gt.T_camera_shaft[:n], gt.q[:n], gt.T_camera_tooltip[:n],
                           {k: v[:n] for k, v in gt.extras.items()})
     res = evaluate(read_csv(tmp_path / "k.csv"), sub, model=builtin_tool)
@@ -2288,7 +2291,7 @@ def test_exact_mode_joint_check_compares_answers_and_track_refined_alike(builtin
     cand = prev[1] + np.radians([0.0, 8.0, 8.0])
     calls, yaws = [], []
 
-    def finish(fine, model, v, T, q, it0, c, mode):
+    def finish(fine, model, v, T, q, it0, c, mode, **kw):
         deep = c.exact_lm.max_iters == cfg.joint_iters
         is_cand = np.allclose(q, cand)
         calls.append((deep, is_cand))
@@ -2328,3 +2331,53 @@ def test_track_cli_a_300_frame_noisy_video_keeps_its_jaws(tmp_path, builtin_tool
                  "--out", str(tmp_path / "o"), "--no-overlay", "--smooth", "0"]) == 0
     r = evaluate(read_csv(tmp_path / "o" / "kinematics.csv"), read_csv(paths["gt"]), builtin_tool)
     assert r["within_5mm_5deg_fraction"] >= 0.95, r["within_5mm_5deg_fraction"]
+
+
+@pytest.mark.parametrize("regain,window,win_at,expected", [
+    (3, 30, None, [11, 12, 13]), (3, 30, 12, [11, 12]), (0, 30, None, []), (2, 2, None, []), (2, 3, None, [11, 12])])
+def test_a_jaw_that_shows_again_is_searched_for(tmp_path, builtin_tool, video, monkeypatch, regain, window, win_at,
+                                                 expected):
+    """A tracked row whose jaw the view hides (its information's jaw_sd over TrackConfig.blind_deg: frames 5-7
+    here) and a later one where it shows (under seen_deg: frame 10 on; 8-9 neither) within regain_window frames:
+    the next regain_checks frames run the wrist / jaw search and the jaw scan, until one's answer is kept; a
+    blind stretch longer ago than regain_window, or regain_checks 0, runs none."""
+    import math
+
+    import surgipose.track as trk
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt, ms = read_csv(paths["gt"]), MaskSource(paths["masks"])
+    now, searched, scanned = [], [], []
+    sd = trk.information_sd
+
+    def jaw_sd(model, T, q, H, c):        # the jaw's sd by frame (the others as computed)
+        out = sd(model, T, q, H, c)
+        out[2] = math.radians(60.0 if 5 <= now[-1] <= 7 else 30.0 if now[-1] in (8, 9) else 5.0)
+        return out
+
+    def recheck(renderer, model, camera, m, win, Ks, obs, T, q, ccfg):
+        searched.append(now[-1])
+        return (T, q, 0.0, 1.0) if now[-1] == win_at else None
+
+    def scan(renderer, model, camera, m, win, T, q, ccfg, yaw=True):
+        scanned.append(now[-1])
+        return None
+
+    monkeypatch.setattr(trk, "information_sd", jaw_sd)
+    monkeypatch.setattr(trk, "joint_recheck", recheck)
+    monkeypatch.setattr(trk, "jaw_scan", scan)
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = trk.TrackConfig(twin_frames=0, joint_recheck_every=0, joint_rise=0.0, joint_rise_noisy=0.0, read_ahead=0,
+                          regain_checks=regain, regain_window=window)
+    summ = trk.track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, 18), _recording(ms, now),
+                            tmp_path / "k.csv", cfg, initial=(gt.T_camera_shaft[0], gt.q[0]))
+    assert summ["status_counts"]["tracked"] == 18
+    assert searched == expected and scanned == expected
+    assert summ["regain_checks"] == {"run": len(expected), "kept": int(win_at is not None)}
+    est = read_csv(tmp_path / "k.csv")
+    assert np.degrees(est.extras["jaw_sd"][6]) == pytest.approx(60.0) and np.degrees(est.extras["jaw_sd"][12]) == pytest.approx(5.0)

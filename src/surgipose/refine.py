@@ -64,6 +64,10 @@ class RefineResult:
     iterations: np.ndarray            # (B,) iterations used
     reason: list                      # per hypothesis: converged | max_iters | failed:<why>
     ok: np.ndarray                    # (B,) bool
+    normal: tuple | None = None       # refine_lm, analytic path without a contour term: (J^T J (9, 9), cost) of the
+                                      # image residuals at the final state where they were computed (always with
+                                      # refine_lm's normal=True): surgipose.smooth.view_information's for the same
+                                      # crops and settings
 
     def best(self) -> int:
         l = self.loss.clone()
@@ -330,12 +334,14 @@ def _terms_np(alphas, prep) -> dict:
 
 
 def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tensor, q0: torch.Tensor,
-              cfg: LMConfig | None = None, terms: bool | str = True) -> RefineResult:
+              cfg: LMConfig | None = None, terms: bool | str = True, normal: bool = False) -> RefineResult:
     """Refine ONE hypothesis (T0 (4,4) or (1,4,4), q0 (3,)) with Levenberg-Marquardt.  With
     ``cfg.w_prior_q > 0`` the joints are pulled toward their starting value q0 (projected), with
     ``cfg.w_prior_rot > 0`` the rotation toward T0's; the reported loss is the image cost alone.
     ``terms`` False: the result's ``terms`` (silhouette terms, hard IoU) are left empty, for callers
-    that use only the state, the loss and the history; "iou": the hard IoU alone."""
+    that use only the state, the loss and the history; "iou": the hard IoU alone.  ``normal``: the analytic
+    path (without a contour term) also computes the image's normal equations at the last step's state, so
+    that the result's ``normal`` holds them at the final state (the fit's information)."""
     if terms not in (True, False, "iou"):
         raise ValueError(f"refine_lm terms must be True, False or 'iou', not {terms!r}")
     want_terms, iou_only = bool(terms), terms == "iou"
@@ -359,6 +365,7 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
 
     contour = cfg.w_contour > 0 and getattr(renderer, "supports_contour", False)
     offset = cfg.offset_prior is not None and getattr(renderer, "supports_offset", False)
+    last_normal = []
     if analytic:
         # normal equations straight from the kernel (exact derivatives, no J in memory); the state is
         # numpy float64 throughout (no per-iteration tensor conversions)
@@ -382,6 +389,8 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                 JtJ, g, cost = JtJ + a, g + b, cost + c
                 img += c - sum(extra["terms"].values()) if extra else c
                 alphas.append(torch.from_numpy(al))
+            if want_j and not contour:
+                last_normal[:] = [T, JtJ, cost]        # the image's normal equations at this state (before priors)
             return (JtJ, g) if want_j else None, cost, (alphas, img)
 
         def step(T, q, dx):
@@ -432,7 +441,8 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
     hist, reason, it = [], "max_iters", 0
     Tc, qc = (T0.numpy(), q0.numpy()) if analytic else (T0, q0)
     with torch.no_grad():
-        ne, cost, (alphas, img_cost) = lm_eval(Tc, qc, cfg.max_iters > 0)     # max_iters 0: the cost alone
+        ne, cost, (alphas, img_cost) = lm_eval(Tc, qc, cfg.max_iters > 0 or normal)   # max_iters 0: the cost alone
+        at_state = list(last_normal)     # the image's normal equations at the current state, where computed
         hist.append(cost)
         for it in range(1, cfg.max_iters + 1):
             if ne is None:
@@ -448,10 +458,11 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
                     continue
                 Tn, qn = step(Tc, qc, dx)
                 # the analytic pass gives the next normal equations with the cost (the last needs none)
-                ne_n, cn, al_n = lm_eval(Tn, qn, analytic and it < cfg.max_iters)
+                ne_n, cn, al_n = lm_eval(Tn, qn, analytic and (it < cfg.max_iters or normal))
                 if math.isfinite(cn) and cn < cost:
                     rel = (cost - cn) / max(cost, 1e-30)
                     Tc, qc, cost, ne, (alphas, img_cost) = Tn, qn, cn, ne_n, al_n
+                    at_state = list(last_normal)
                     lam = max(lam / 3, 1e-7)
                     improved = True
                     break
@@ -476,11 +487,12 @@ def refine_lm(renderer, model, K: torch.Tensor, obs: Observation, T0: torch.Tens
             iou = (hard_iou_arrays(alphas[-1].numpy(), prep[-1][1], prep[-1][3]) if analytic
                    else hard_iou_of(alphas[-1], views[-1][1]))
             terms["hard_iou"] = torch.tensor([iou])
+    normal = (at_state[1], at_state[2]) if at_state and at_state[0] is Tc else None
     Tc, qc = torch.as_tensor(Tc), torch.as_tensor(qc)
     ok = np.array([math.isfinite(cost) and bool(torch.isfinite(Tc).all()) and float(Tc[2, 3]) > 0])
     # loss: the image residual cost alone (no prior, no contour term), comparable across calls
     return RefineResult(Tc[None], qc[None], torch.tensor([img_cost]), terms, np.array(hist)[:, None], np.array([it]),
-                        [reason], ok)
+                        [reason], ok, normal)
 
 
 def refine_lm_batch(renderer, model, K, obs, T0, q0, cfg: LMConfig | None = None):

@@ -8,6 +8,7 @@ after the last complete row.
 """
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -74,6 +75,14 @@ class TrackConfig:
     joint_rise_gap: int = 10           # frames' median cost also runs that search, at most every joint_rise_gap frames
     jaw_scan: bool = True              # ... and on a clean video the search also scans each jaw alone (coarse.jaw_scan;
                                        # with the exact mesh in "exact" mode)
+    regain_checks: int = 3             # a jaw the view hid (a tracked row's jaw_sd, smooth.information_sd, over blind_deg)
+    blind_deg: float = 45.0            # that shows again (a later row's under seen_deg, within regain_window frames) runs
+    seen_deg: float = 15.0             # the wrist / jaw search with the jaw scan on the next regain_checks frames, until
+    regain_window: int = 30            # one's answer is kept: the hidden jaw did not follow the truth, and the scheduled
+                                       # searches, their gap doubled, miss the frames where it shows (dvrk_model tissue
+                                       # lift seed 5, noisy masks: jaw_1 hidden 45 deg while the truth went 57 -> 17 deg,
+                                       # shown again from frame 39, the truth's basin 0.57-0.66 x the track's cost from
+                                       # frame 42; within 0.35 -> 0.53; 0: off)
     joint_rise_noisy: float = 1.5      # on a noisy video, a tracked fit costing more than this x the recent median, but not
     joint_rise_gap_noisy: int = 10     # suspect (a bad mask's frame: the suspect rule's), runs the same search with the jaw
                                        # scan, at most every joint_rise_gap_noisy frames (0: off); a winning answer is not
@@ -313,6 +322,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     lost_run = 0         # coarse searches in a row that ended "lost" (TrackConfig.lost_backoff_after)
     search_at = 0        # ... and the first frame the next one may run on
     unsearched = 0       # frames reported lost without a search (that back-off)
+    blind_at = None      # the last tracked frame whose jaw the view hid (TrackConfig.regain_checks) ...
+    regain = 0           # ... and the frames left that search the wrist / jaws now that it shows
 
     def prepare(item):
         """A frame's usable mask and its silhouette crops (None for a frame done before a resume), with the
@@ -333,6 +344,17 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
         _backfill(renderer, model, camera, frames_back, pending, last, last_vel, cfg, stage, fine, mode,
                   _held(cfg, float(np.median(recent))) if recent else cfg)
 
+    def row_information(r):
+        """A row's information and cost at its state: its last fit's where that computed it (``r["_known"]``), else
+        computed (:func:`surgipose.smooth.view_information`, the same)."""
+        key = _state_key(*r["_state"])
+        Hc = r["_known"].get(key)
+        if Hc is None:
+            Hc = r["_known"][key] = view_information(final, *r["_state"], *r["_views"][:2], cfg.exact_lm.render.sigma_px,
+                                                     cfg.exact_lm.render.depth_tau, cfg.information_offset)
+            stage["n_information_computed"] = stage.get("n_information_computed", 0) + 1
+        return Hc
+
     def flush():
         """Write the held rows, with their information's standard deviations (and keep the information)."""
         nonlocal pending
@@ -340,8 +362,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             ti = time.perf_counter()
             for r in pending:
                 if r.get("_state") is not None and r["_views"] is not None:
-                    Hc = view_information(final, *r["_state"], *r["_views"][:2], cfg.exact_lm.render.sigma_px,
-                                          cfg.exact_lm.render.depth_tau, cfg.information_offset)
+                    Hc = row_information(r)
                     if information is not None:
                         information[own(r["frame"])] = Hc
                     if cfg.report_sd:
@@ -372,7 +393,7 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             t0 = time.perf_counter() - t_mask - t_crop      # the row's ms: its mask and crops, and its fits
             img = image_of(rgb) if cfg.needs_rgb else None      # the colour the fits use (else not converted)
             # (not written) the frame's mask and colour, for the roll twin's colour check (TrackConfig.twin_rgb)
-            row = {"frame": idx, "time_s": t_s, "_mask": m, "_rgb": rgb}
+            row = {"frame": idx, "time_s": t_s, "_mask": m, "_rgb": rgb, "_known": {}}
             # fv: this frame's crops, made once (silhouette fits; the colour crop is per call)
             if m is None:
                 status, T, q, loss, iou, nit = "no_mask", None, None, np.nan, np.nan, 0
@@ -389,6 +410,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             else:
                 allow = idx - last_coarse >= recheck_gap
                 jc = cfg.joint_recheck_every > 0 and idx - last_joint >= joint_gap
+                regained = regain > 0 and cfg.method == "lm"
+                jc = jc or regained
                 # a clean video (its recent fits cost under clean_cost): the joints' velocity predicts their
                 # start, and a fit costing far more than the recent ones is searched for a stuck joint, the
                 # jaws scanned one by one (on noisy masks a joint's step and a jaw's cost are too weak a cue)
@@ -432,9 +455,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     alt=(answer if answer is not None else
                          good[1] if (cfg.second_start and was_suspect and good is not None and idx - good[0] == 2) else None),
                     alt_gain=cfg.joint_gain if answer is not None else 1.0, alt_moves=answer is not None,
-                    views=fv, rise_cost=rise, jaws=(clean or noisy_rise) and cfg.jaw_scan, predict_q=clean,
+                    views=fv, rise_cost=rise, jaws=(clean or noisy_rise or regained) and cfg.jaw_scan, predict_q=clean,
                     defer=defer, rise_cap=suspect if noisy_rise else None, noisy=med is not None and not clean,
-                    confirm=consecutive and idx in confirm_at, alt_hold=hold)
+                    confirm=consecutive and idx in confirm_at, alt_hold=hold, known=row["_known"])
                 deferred = ((idx, hold["state"], wins + 1) if hold and "state" in hold
                             else (idx, defer["state"], 0) if defer and "state" in defer else None)
                 if cfg.method == "lm" and waiting and held is not cfg and status == "tracked" and not ran and loss > suspect:
@@ -455,6 +478,11 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                     search = search_new
                 if status == "tracked" and not glitch:
                     recent = (recent + [loss])[-15:]
+                if regained:
+                    stage["n_regain_checks"] = stage.get("n_regain_checks", 0) + 1
+                    won = ran or stage.get("n_joint_kept", 0) > kept0
+                    stage["n_regain_kept"] = stage.get("n_regain_kept", 0) + int(won)
+                    regain = 0 if won else regain - 1
                 if jc or ran or stage.get("n_joint_checks", 0) > checks0:
                     last_joint = idx
                     joint_gap = (cfg.joint_recheck_every if ran or stage.get("n_joint_kept", 0) > kept0
@@ -535,6 +563,15 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 row.update(KinematicsTable.from_states(model, [idx], [t_s], T[None], q[None]).row(0))
                 row["_state"] = (T, q)           # (not written) the state, for the information
             row["_views"] = fv
+            if cfg.regain_checks > 0 and status == "tracked" and row.get("_state") is not None and fv is not None:
+                # (the tracking's own use of the row's information: timed as tracking, "observability")
+                ti = time.perf_counter()
+                jaw_sd = math.degrees(float(information_sd(model, T, q, *row_information(row))[2]))
+                stage["observability"] = stage.get("observability", 0.0) + time.perf_counter() - ti
+                if jaw_sd > cfg.blind_deg:
+                    blind_at = idx
+                elif jaw_sd < cfg.seen_deg and blind_at is not None and idx - blind_at <= cfg.regain_window:
+                    blind_at, regain = None, cfg.regain_checks
             ms = 1e3 * (time.perf_counter() - t0)
             row.update(status=status, loss=loss, iou=iou, iterations=nit, ms=ms)
             pending.append(row)
@@ -579,6 +616,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     predictions = {"run": int(stage.pop("n_prediction_fits", 0)), "kept": int(stage.pop("n_prediction_kept", 0))}
     deep = {"run": int(stage.pop("n_deep_fits", 0)), "kept": int(stage.pop("n_deep_kept", 0))}
     second = {"kept": int(stage.pop("n_alt_kept", 0)), "held": int(stage.pop("n_answer_held", 0))}
+    regains = {"run": int(stage.pop("n_regain_checks", 0)), "kept": int(stage.pop("n_regain_kept", 0))}
+    computed = int(stage.pop("n_information_computed", 0))
     return {"frames": n, "status_counts": stats, "refine_mode": mode or "search renderer only",
             "ms_per_frame_median": float(np.median(times)) if times else None,
             "iterations_per_frame_mean": float(np.mean(iters)) if iters else None,
@@ -590,6 +629,8 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
             "prediction_fits": predictions,   # "exact" mode: suspect fits fitted again from the plain prediction, and kept
             "deep_fits": deep,             # suspect fits refined further before a coarse search, and those kept
             "second_starts": second,       # second starts' fits kept, and jumping search answers' wins held back
+            "regain_checks": regains,      # wrist / jaw searches once a hidden jaw showed again, and those that won
+            "information_computed": computed,   # rows whose information was computed (not their last fit's)
             "lost_unsearched": unsearched,  # frames reported lost without a search (TrackConfig.lost_backoff_after)
             "seconds_per_stage": {k: round(v, 4) for k, v in stage.items()},
             "fps_per_stage": {k: (round(n / v, 1) if v > 0 else None) for k, v in stage.items()}}
@@ -860,7 +901,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
          suspect_ok: bool = False, alt=None, jump_guard: bool = False, views=None, rise_cost: float | None = None,
          jaws: bool = False, predict_q: bool = False, defer: dict | None = None, rise_cap: float | None = None,
          alt_gain: float = 1.0, confirm: bool = False, noisy: bool = False, alt_hold: dict | None = None,
-         alt_moves: bool = False):
+         alt_moves: bool = False, known: dict | None = None):
     """-> (status, T, q, loss, iou, iterations, coarse_ran, search state); adds seconds per stage to ``stage``.
     ``no_coarse``: never fall back to the coarse estimator (a frame that does not track is "lost"; a
     suspect fit is returned as it is).
@@ -890,7 +931,8 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     ``predict_q``: the joints start from their constant-velocity prediction (``cfg.q_velocity``).
     ``confirm``: a tracked fit costing more than ``cfg.max_cost`` runs the coarse search (a costly
     re-initialisation confirmed, ``cfg.confirm_after``); its answer is kept where it fits better.
-    ``noisy``: the video's masks are noisy (``cfg.noisy_jump_gain`` applies to the wrist / jaw search)."""
+    ``noisy``: the video's masks are noisy (``cfg.noisy_jump_gain`` applies to the wrist / jaw search).
+    ``known``: a dict that gets the information of the frame's fits where their last LM computed it (:func:`_finish`)."""
     stage = stage if stage is not None else {}
     add = lambda k, t: stage.__setitem__(k, stage.get(k, 0.0) + time.perf_counter() - t)
     fine = fine if mode is not None else None
@@ -898,7 +940,7 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     views = None if needs_rgb else views
 
     def finish(T, q, it0):
-        return _finish(fine, model, views, T, q, it0, cfg, mode)
+        return _finish(fine, model, views, T, q, it0, cfg, mode, known=known)
 
     tracked = None
     search_out = None
@@ -1192,15 +1234,36 @@ def _suspect(cfg: TrackConfig, usual_cost: float | None) -> float:
     return cfg.suspect_factor * usual_cost if usual_cost else cfg.max_cost
 
 
-def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode):
+def _finish(fine, model, views, T, q, it0, cfg: TrackConfig, mode, known: dict | None = None):
     """The last LM of a frame, through the fine renderer ("hybrid": ``cfg.fine_lm`` on the distal
-    crop; "exact": ``cfg.exact_lm`` on both) -> (T, q, cost, iou, its) or None."""
+    crop; "exact": ``cfg.exact_lm`` on both) -> (T, q, cost, iou, its) or None.  ``known``: a dict (a row's, in
+    :func:`track_frames`) that gets the fit's information (H, cost) at its result under :func:`_state_key`,
+    where it is the rows' own (:func:`_same_information`)."""
     k, lm = (-1, cfg.fine_lm) if mode == "hybrid" else (0, cfg.exact_lm)
-    r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.as_tensor(T), torch.as_tensor(q), lm, terms="iou")
+    want = known is not None and _same_information(cfg, mode) and all(o.parts is None for o in views[1])
+    r = refine_lm(fine, model, views[0][k:], views[1][k:], torch.as_tensor(T), torch.as_tensor(q), lm, terms="iou",
+                  normal=want)
     if not r.ok[0]:
         return None
-    return (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
-            float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
+    out = (r.T_camera_shaft[0].double().numpy(), r.q[0].double().numpy(), float(r.loss[0]),
+           float(r.terms["hard_iou"][0]), it0 + int(r.iterations[0]))
+    if want and r.normal is not None:
+        known[_state_key(out[0], out[1])] = r.normal
+    return out
+
+
+def _same_information(cfg: TrackConfig, mode) -> bool:
+    """Whether the "exact" mode's last LM (``cfg.exact_lm``, both crops, the mesh) computes the very information
+    that the rows' standard deviations and the smoother use (:func:`surgipose.smooth.view_information` with
+    ``cfg.information_offset``): the silhouette alone (on crops without parts), weighted 1, the same mask-offset
+    nuisance (refine_lm gives the information only on its analytic path without a contour term)."""
+    lm = cfg.exact_lm
+    return mode == "exact" and lm.w_sil == 1.0 and lm.w_rgb == 0 and lm.offset_prior == cfg.information_offset
+
+
+def _state_key(T, q) -> bytes:
+    """A state's key in a row's known information: its numbers' bytes (the very state, not one near it)."""
+    return np.asarray(T, np.float64).tobytes() + np.asarray(q, np.float64).tobytes()
 
 
 def _twin_tracks_well(cost: float, main: float, usual: float | None, n: int, cfg: TrackConfig) -> bool:
