@@ -15,6 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_refine import errors, random_state, setup  # noqa: E402
 from surgipose.coarse import CoarseConfig, coarse_estimate  # noqa: E402
+from surgipose.environment import versions_line  # noqa: E402
 from surgipose.geometry import rotation_angle  # noqa: E402
 from surgipose.joints import q_model_to_dvrk, roll_twin  # noqa: E402
 from surgipose.render.mesh import MeshRenderer  # noqa: E402
@@ -61,6 +62,7 @@ def main():
     ok = [e["tip_mm"] < 5 and e["shaft_deg"] < 5 for e in rows]
     med = {k: float(np.median([abs(e[k]) for e in rows])) for k in rows[0]}
     print(f"tool {model.name}, mode {a.mode}, fine {a.fine}, {a.frames} random first frames (640x480, clean mask + RGB)")
+    print(f"software: {versions_line()}")
     print(f"right basin (tip < 5 mm and shaft < 5 deg): {sum(ok)}/{len(ok)} = {100 * np.mean(ok):.0f} %")
     print(f"whole state right (tool tip < 5 mm, tool-tip frame < 5 deg, dVRK joints < 5 deg): {sum(full)}/{len(full)}"
           f" = {100 * np.mean(full):.0f} %; the 180-degree roll twin instead: {sum(twin)}")

@@ -30,6 +30,7 @@ import torch
 from surgipose.camera import Camera
 from surgipose.coarse import CoarseConfig, coarse_estimate
 from surgipose.crop import make_views
+from surgipose.environment import versions_line
 from surgipose.geometry import rotvec_to_matrix
 from surgipose.joints import q_model_to_dvrk, roll_twin
 from surgipose.refine import LMConfig, refine_lm
@@ -103,6 +104,7 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     ours, peers, bases, tiles = [], [], [], []
     print(f"tool {model.name}; intrinsics B; {len(rows)} real frames; final refinement: {a.fine}")
+    print(f"software: {versions_line()}")
     lm = LMConfig(max_iters=10, offset_prior=a.offset_prior)     # the final refinement of each frame and its twin
     colour_ren = twin_colour_renderer(final, model)          # as the tracker draws the colour
     print(f"{'sample':>6} {'IoU':>6} {'pitch_err':>9} {'yaw_err':>8} {'jaw_err':>8} {'twin':>5} {'col_lr':>7} {'sil_lr':>7} {'peer_mm':>8} "

@@ -26,6 +26,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from surgipose.camera import Camera
+from surgipose.environment import versions_line
 from surgipose.synth.video import render_video
 from surgipose.tool import load_tool
 
@@ -70,6 +71,7 @@ def main():
             render_video(videos[tool][0], model, cam, a.trajectory, n_frames=a.frames, seed=a.seed)
         print(f"{a.frames} frames 640x480 ({a.trajectory}, seed {a.seed}), {os.cpu_count()} cores, "
               f"{'two passes' if a.two_pass else 'one pass'}; ms per frame per stage")
+        print(f"software: {versions_line()}")
         print(f"{'round':>5} {'tool':>21} {'masks':>11} {'fps':>6} {'no_coarse':>9} {'ms_med':>6} "
               + " ".join(f"{s:>11}" for s in STAGES))
         for r in range(a.rounds):

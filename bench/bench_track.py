@@ -32,6 +32,7 @@ from surgipose.tool import load_tool
 from surgipose.render.mesh import MeshRenderer
 from surgipose.smooth import smooth_table
 from surgipose.commands.track import option_changes, smoother, track_options
+from surgipose.environment import versions_line
 from surgipose.errors import SurgiposeError
 from surgipose.track import TrackConfig, second_pass, track_frames, tracked_information
 from surgipose.videoread import iter_frames
@@ -109,6 +110,7 @@ def main():
         print(f"tracker options {a.config}: {json.dumps(option_changes(base, smooth_file))} over the defaults")
     print(f"tool {model.name}, {a.frames} frames {w}x{h} (fx {a.fx:g} px), seed {a.seed}, init={a.init}, per-frame method={a.method}, "
           f"fine={a.fine}")
+    print(f"software: {versions_line()}")
     print(" ".join(f"{h:>12}" for h in hdr))
     pooled = {}          # masks -> per-frame (failing, roll twin, yaw_sd, jaw_sd) of the raw tables
     with tempfile.TemporaryDirectory() as tmp:

@@ -257,6 +257,11 @@ def test_track_cli_options_file(tmp_path, video, capsys):
     np.testing.assert_allclose(sm.T_camera_shaft[1, :3, 3], np.median(raw.T_camera_shaft[:3, :3, 3], axis=0), atol=1e-9)
     args += ["--smooth", "0"]
     assert summ["config_file"] == str(tmp_path / "a.yaml")
+    import surgipose
+    import torch
+
+    # what produced the numbers (surgipose.environment.versions)
+    assert summ["versions"]["surgipose"] == surgipose.__version__ and summ["versions"]["torch"] == torch.__version__
     est = read_csv(tmp_path / "o" / "kinematics.csv")
     assert len(est) == 4 and np.isnan(est.extras["jaw_sd"]).all()      # (the column stays, empty)
     assert json.loads((tmp_path / "o" / "options.json").read_text())["config_changes"] == summ["config_changes"]

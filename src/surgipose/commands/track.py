@@ -274,6 +274,9 @@ def run_track(args):
     from ..render import kernels_compiled
 
     summary["kernels_compiled"] = kernels_compiled()
+    from ..environment import versions
+
+    summary["versions"] = versions()         # what produced these numbers (surgipose.environment)
     if summary["kernels_compiled"]:
         print(f"note: this run compiled {summary['kernels_compiled']} numba kernels (a fresh install's first run; "
               f"they are cached now): its timings include that compilation", file=sys.stderr)
