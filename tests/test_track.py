@@ -210,6 +210,76 @@ def test_track_resume_continues_after_last_row(tmp_path, builtin_tool, video):
     assert summ["frames"] == 4          # only frames 4..7 were processed on resume
 
 
+def test_a_resumed_run_continues_its_last_rows_track(tmp_path, builtin_tool, video):
+    """A resume takes over what its table tells of the track (the last row's motion, what the video's fits
+    cost, the search schedules' last frames): the frames after the interruption are fitted as the
+    uninterrupted run fits them (before, the first of them started unmoved and without the priors)."""
+    from surgipose.masks import MaskSource
+    from surgipose.render.fit import get_primitives
+    from surgipose.render.primitives import PrimitiveRenderer
+    from surgipose.table import read_csv
+    from surgipose.track import TrackConfig, track_frames
+    from surgipose.videoread import iter_frames
+
+    cam, paths = video
+    gt = read_csv(paths["gt"])
+    ms = MaskSource(paths["masks"])
+    r = PrimitiveRenderer(builtin_tool, get_primitives(builtin_tool))
+    cfg = TrackConfig(joint_recheck_every=0, twin_frames=0, backfill=0, report_sd=False)
+    init = (gt.T_camera_shaft[0], gt.q[0])
+
+    def run(out, stop, resume=False):
+        return track_frames(r, builtin_tool, cam, iter_frames(paths["video"], 0, stop), lambda i: ms[i], out, cfg,
+                            resume=resume, initial=init)
+
+    run(tmp_path / "whole.csv", 10)
+    run(tmp_path / "cut.csv", 6)
+    assert run(tmp_path / "cut.csv", 10, resume=True)["frames"] == 4
+    whole, cut = read_csv(tmp_path / "whole.csv"), read_csv(tmp_path / "cut.csv")
+    assert list(cut.frame) == list(range(10)) and list(cut.extras["status"]) == list(whole.extras["status"])
+    np.testing.assert_allclose(cut.T_camera_tooltip, whole.T_camera_tooltip, atol=1e-9)
+    np.testing.assert_allclose(cut.q, whole.q, atol=1e-9)
+
+
+def test_the_resumed_track_read_from_a_table():
+    """What a resume takes over (track._resumed_track): the last estimate, the motion only between two
+    consecutive tracked rows, the last 15 tracked costs, the last re-initialisation, a jaw hidden within
+    the regain window (and the searches due where the last row shows it again)."""
+    from surgipose.table import KinematicsTable
+    from surgipose.track import TrackConfig, _resumed_track
+
+    n = 20
+    T = np.repeat(np.eye(4)[None], n, 0)
+    T[:, 2, 3] = 0.1 + 0.001 * np.arange(n)
+    q = np.zeros((n, 3))
+    status = np.array(["reinitialised"] + ["tracked"] * 16 + ["no_mask", "reinitialised", "tracked"], dtype=object)
+    T[17] = np.nan
+    q[17] = np.nan
+    loss = np.arange(n, dtype=float)
+    sd = np.full(n, np.radians(5.0))
+    t = KinematicsTable(np.arange(n), np.arange(n) / 30.0, T, q, T.copy(),
+                        {"status": status, "loss": loss, "jaw_sd": sd})
+    cfg = TrackConfig()
+    got = _resumed_track(t, lambda k: k, cfg)
+    assert got["prev_ok"] == 19 and got["last_init"] == 18 and got["prev"][0][2, 3] == T[19, 2, 3]
+    assert got["vel"] is not None and got["vel"][1][2, 3] == T[18, 2, 3]      # 18 -> 19: consecutive, 19 tracked
+    assert got["recent"] == [float(k) for k in range(3, 17)] + [19.0]        # tracked rows only, the last 15
+    assert got["blind_at"] is None and got["regain"] == 0
+    status[19] = "reinitialised"                                               # a jump, not motion
+    assert _resumed_track(t, lambda k: k, cfg)["vel"] is None
+    status[19] = "tracked"
+    sd[10] = np.radians(60.0)                                                  # hidden at 10, seen at 11
+    assert _resumed_track(t, lambda k: k, cfg)["blind_at"] is None
+    sd[11:] = np.radians(30.0)                                                 # ... not seen after it: still hidden
+    assert _resumed_track(t, lambda k: k, cfg)["blind_at"] == 10
+    sd[19] = np.radians(5.0)                                                   # the last row shows it again
+    got = _resumed_track(t, lambda k: k, cfg)
+    assert got["blind_at"] is None and got["regain"] == cfg.regain_checks
+    assert _resumed_track(t, lambda k: k, TrackConfig(regain_window=5))["regain"] == 0   # too long ago
+    status[:] = "lost"
+    assert _resumed_track(t, lambda k: k, cfg) is None
+
+
 def test_track_cli_rejects_mismatched_camera(tmp_path, video, capsys):
     from surgipose.camera_io import write_ros_camera_info
     from surgipose.cli import main

@@ -286,13 +286,14 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     mode = refine_mode(renderer, fine, model, cfg)
     out_csv = Path(out_csv)
     done, prev = set(), initial   # initial: optional (T_camera_shaft, q) to warm-start the first frame
+    resumed = None
     if resume and out_csv.is_file():
         truncate_incomplete(out_csv)
         old = read_csv(out_csv)
         done = set(own(int(f)) for f in old.frame)
-        ok = [i for i in range(len(old)) if np.isfinite(old.T_camera_shaft[i]).all()]
-        if ok:
-            prev = (old.T_camera_shaft[ok[-1]], old.q[ok[-1]])
+        resumed = _resumed_track(old, own, cfg)
+        if resumed is not None:
+            prev = resumed["prev"]
     writer = TableWriter(out_csv, QUALITY_COLS, append=resume)
     stats = {s: 0 for s in STATUSES}
     times, iters = [], []
@@ -324,6 +325,13 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
     unsearched = 0       # frames reported lost without a search (that back-off)
     blind_at = None      # the last tracked frame whose jaw the view hid (TrackConfig.regain_checks) ...
     regain = 0           # ... and the frames left that search the wrist / jaws now that it shows
+    if resumed is not None:
+        # a resume continues its table's last row's track, as far as the table tells: what the video's fits
+        # cost, the motion, the search schedules' last frames, a jaw the view hid (not: the search model's
+        # state, the schedules' gaps, a roll-twin window the interruption cut short)
+        prev_ok = last_joint = last_coarse = resumed["prev_ok"]
+        recent, vel, blind_at, regain = resumed["recent"], resumed["vel"], resumed["blind_at"], resumed["regain"]
+        last_init = resumed["last_init"] if resumed["last_init"] is not None else last_init
 
     def prepare(item):
         """A frame's usable mask and its silhouette crops (None for a frame done before a resume), with the
@@ -1143,6 +1151,45 @@ def _one(renderer, model, camera, mask, rgb, prev, vel, cfg: TrackConfig, allow_
     if ok and mode == "exact":           # the search model's own fit here, so that the next frame has its motion
         search_new = _converged(renderer, model, _search_views(views, cfg), (T, q), cfg.lm)[1]
     return status, T, q, loss, iou, cfg.coarse.lm_iters, True, search_new
+
+
+def _resumed_track(old, own, cfg: TrackConfig) -> dict | None:
+    """What a resumed run takes over from the rows ``old`` (a :class:`KinematicsTable` read back, in the
+    order they were tracked; ``own``: a frame's number -> its position in that order): "prev" (T, q) and
+    "prev_ok" (position) of the last row with an estimate, "recent": the costs of the last 15 tracked rows,
+    "vel": the motion of the last two rows where they are consecutive tracked ones, "last_init": the last
+    re-initialisation's position, "blind_at": the last tracked row whose jaw_sd is over ``cfg.blind_deg``
+    with no row under ``cfg.seen_deg`` after it, within ``cfg.regain_window``, and "regain": the searches
+    due where the last row is that row (TrackConfig.regain_checks) -> None where no row has an estimate."""
+    status = old.extras.get("status")
+    has = [i for i in range(len(old)) if np.isfinite(old.T_camera_shaft[i]).all() and np.isfinite(old.q[i]).all()
+           and (status is None or status[i] not in ("lost", "no_mask"))]
+    if not has:
+        return None
+    pos = [own(int(f)) for f in old.frame]
+    tracked = [i for i in has if status is None or status[i] == "tracked"]
+    loss = old.extras.get("loss")
+    recent = ([] if loss is None else [float(loss[i]) for i in tracked if np.isfinite(float(loss[i]))])[-15:]
+    last, vel = has[-1], None
+    if (len(has) > 1 and (status is None or status[last] == "tracked") and pos[last] - pos[has[-2]] == 1):
+        b = has[-2]
+        vel = (old.T_camera_shaft[last], old.T_camera_shaft[b], old.q[last], old.q[b])
+    inits = [i for i in has if status is not None and status[i] == "reinitialised"]
+    blind_at, regain = None, 0
+    sd = old.extras.get("jaw_sd")
+    if sd is not None:
+        for i in tracked:
+            d = math.degrees(float(sd[i]))
+            if d > cfg.blind_deg:
+                blind_at = pos[i]
+            elif d < cfg.seen_deg and blind_at is not None:
+                # the jaw showed again: the searches ran on the rows after this one (the last row: none yet)
+                regain = cfg.regain_checks if i == last and pos[i] - blind_at <= cfg.regain_window else 0
+                blind_at = None
+        if blind_at is not None and pos[last] - blind_at > cfg.regain_window:
+            blind_at = None
+    return {"prev": (old.T_camera_shaft[last], old.q[last]), "prev_ok": pos[last], "recent": recent, "vel": vel,
+            "last_init": pos[inits[-1]] if inits else None, "blind_at": blind_at, "regain": regain}
 
 
 def _motion(vel, q_velocity: float):
