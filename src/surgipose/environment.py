@@ -8,6 +8,7 @@ search won or lost by a few per cent) then move some rows."""
 from __future__ import annotations
 
 import platform
+import sys
 from importlib import metadata
 
 from . import __version__
@@ -23,8 +24,6 @@ def versions() -> dict:
     """{"surgipose", "python", each of :data:`PACKAGES` (None where it is not installed), "cuda"}: "cuda" is
     the first CUDA device's name where torch is already imported and sees one, else None (this function
     imports nothing heavy itself)."""
-    import sys
-
     out = {"surgipose": __version__, "python": platform.python_version()}
     for name, dists in PACKAGES.items():
         out[name] = None

@@ -576,10 +576,9 @@ def track_frames(renderer, model, camera: Camera, frames, masks, out_csv, cfg: T
                 ti = time.perf_counter()
                 jaw_sd = math.degrees(float(information_sd(model, T, q, *row_information(row))[2]))
                 stage["observability"] = stage.get("observability", 0.0) + time.perf_counter() - ti
-                if jaw_sd > cfg.blind_deg:
-                    blind_at = idx
-                elif jaw_sd < cfg.seen_deg and blind_at is not None and idx - blind_at <= cfg.regain_window:
-                    blind_at, regain = None, cfg.regain_checks
+                blind_at, armed = _regain_rule(blind_at, idx, jaw_sd, cfg)
+                if armed:
+                    regain = cfg.regain_checks
             ms = 1e3 * (time.perf_counter() - t0)
             row.update(status=status, loss=loss, iou=iou, iterations=nit, ms=ms)
             pending.append(row)
@@ -1162,8 +1161,7 @@ def _resumed_track(old, own, cfg: TrackConfig) -> dict | None:
     with no row under ``cfg.seen_deg`` after it, within ``cfg.regain_window``, and "regain": the searches
     due where the last row is that row (TrackConfig.regain_checks) -> None where no row has an estimate."""
     status = old.extras.get("status")
-    has = [i for i in range(len(old)) if np.isfinite(old.T_camera_shaft[i]).all() and np.isfinite(old.q[i]).all()
-           and (status is None or status[i] not in ("lost", "no_mask"))]
+    has = np.flatnonzero(old.valid).tolist()
     if not has:
         return None
     pos = [own(int(f)) for f in old.frame]
@@ -1175,21 +1173,29 @@ def _resumed_track(old, own, cfg: TrackConfig) -> dict | None:
         b = has[-2]
         vel = (old.T_camera_shaft[last], old.T_camera_shaft[b], old.q[last], old.q[b])
     inits = [i for i in has if status is not None and status[i] == "reinitialised"]
-    blind_at, regain = None, 0
+    blind_at, armed_at = None, None
     sd = old.extras.get("jaw_sd")
-    if sd is not None:
+    if sd is not None:          # the tracker's own rule over the rows (a NaN sd, not reported, changes nothing)
         for i in tracked:
-            d = math.degrees(float(sd[i]))
-            if d > cfg.blind_deg:
-                blind_at = pos[i]
-            elif d < cfg.seen_deg and blind_at is not None:
-                # the jaw showed again: the searches ran on the rows after this one (the last row: none yet)
-                regain = cfg.regain_checks if i == last and pos[i] - blind_at <= cfg.regain_window else 0
-                blind_at = None
+            blind_at, armed = _regain_rule(blind_at, pos[i], math.degrees(float(sd[i])), cfg)
+            armed_at = i if armed else armed_at
         if blind_at is not None and pos[last] - blind_at > cfg.regain_window:
             blind_at = None
+    # the searches an arming row starts run on the rows after it: due only where it is the last row
+    regain = cfg.regain_checks if armed_at == last else 0
     return {"prev": (old.T_camera_shaft[last], old.q[last]), "prev_ok": pos[last], "recent": recent, "vel": vel,
             "last_init": pos[inits[-1]] if inits else None, "blind_at": blind_at, "regain": regain}
+
+
+def _regain_rule(blind_at, idx: int, jaw_sd_deg: float, cfg: TrackConfig):
+    """One tracked row of the regain rule (TrackConfig.regain_checks): the row at ``idx`` with ``jaw_sd_deg``
+    after the last blind row ``blind_at`` (or None) -> (the last blind row now, whether the row arms the
+    searches: its jaw shows again within the window)."""
+    if jaw_sd_deg > cfg.blind_deg:
+        return idx, False
+    if jaw_sd_deg < cfg.seen_deg and blind_at is not None and idx - blind_at <= cfg.regain_window:
+        return None, True
+    return blind_at, False
 
 
 def _motion(vel, q_velocity: float):
